@@ -1,0 +1,1 @@
+"""Viewpoint sampling and offscreen rendering (pyrender over EGL or OSMesa)."""
