@@ -1,0 +1,166 @@
+"""The `kpgen` command: parses options and calls library functions, nothing more.
+
+A user's mistake (a `KpgenError`) is printed as one line on stderr with exit status 2.
+"""
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from kpgen.errors import InputError, KpgenError
+
+ERROR_EXIT = 2
+
+
+class _Group(click.Group):
+    """A click group that turns `KpgenError` into one line and a non-zero exit."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KpgenError as error:
+            click.echo(f"kpgen: error: {error}", err=True)
+            ctx.exit(ERROR_EXIT)
+
+
+@click.group(cls=_Group)
+@click.version_option(package_name="kpgen")
+def main():
+    """kpgen: SIFT-FPS keypoints, synthetic RGB-D data and an FFB6D trainer for 6D object pose."""
+
+
+@main.command("select")
+@click.option("--mesh", "meshes", multiple=True, type=click.Path(path_type=Path),
+              help="Mesh file (.ply, .obj, .glb, .gltf); repeat for several.")
+@click.option("--mesh-dir", type=click.Path(path_type=Path), help="Folder of mesh files.")
+@click.option("-n", "n", default=8, show_default=True, type=click.IntRange(min=1),
+              help="Number of keypoints.")
+@click.option("--views", default=64, show_default=True, type=click.IntRange(min=4),
+              help="Selection views on a Fibonacci sphere.")
+@click.option("--holdout-views", default=16, show_default=True, type=click.IntRange(min=1),
+              help="Held-out views for the repeatability report.")
+@click.option("--detector", default="sift", show_default=True,
+              type=click.Choice(["sift", "orb", "akaze"], case_sensitive=False))
+@click.option("--units", default="auto", show_default=True, type=click.Choice(["auto", "m", "mm"]))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--image-size", default=480, show_default=True, type=click.IntRange(min=64, max=4096),
+              help="Side of the square rendered views, pixels.")
+@click.option("--radius-px", default=3.0, show_default=True, type=click.FloatRange(min=0.5),
+              help="A detection within this many pixels counts as a repeat.")
+@click.option("--out", "out_dir", default="keypoints", show_default=True, type=click.Path(path_type=Path))
+@click.option("--name", help="Object name for the output files (one mesh only).")
+@click.option("--vis", is_flag=True, help="Also write NAME_keypoints.png, a contact sheet of held-out views.")
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
+              help="Meshes processed in parallel.")
+@click.option("--gl", default="egl", show_default=True, type=click.Choice(["egl", "osmesa"]),
+              help="OpenGL platform for offscreen rendering.")
+def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, seed, image_size,
+                   radius_px, out_dir, name, vis, workers, gl):
+    """Choose SIFT-FPS keypoints for each mesh and write FFB6D keypoint files."""
+    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.mesh import find_meshes
+    from kpgen.render.sift_fps import JobSettings, run_batch
+
+    paths = list(meshes) + (find_meshes(mesh_dir) if mesh_dir else [])
+    if not paths:
+        raise click.UsageError("give --mesh PATH or --mesh-dir DIR")
+    if name and len(paths) > 1:
+        raise click.UsageError("--name needs exactly one mesh")
+    for path in paths:
+        if not Path(path).is_file():
+            raise InputError("no such file", path)
+    _check_unique_names(paths, name)
+    prepare_output_dir(out_dir)
+    settings = JobSettings(n=n, views=views, holdout_views=holdout_views, detector=detector.lower(),
+                           image_size=image_size, radius_px=radius_px, units=units, seed=seed)
+    jobs = [(path, name) for path in paths]
+    outcomes = _with_progress(run_batch(jobs, settings, out_dir, vis, workers, gl), len(jobs))
+    failed = _print_outcomes(outcomes)
+    if failed:
+        sys.exit(ERROR_EXIT)
+
+
+def _check_unique_names(paths, name):
+    names = {}
+    for path in paths:
+        stem = name or Path(path).name.split(".")[0]
+        if stem in names:
+            raise InputError(f"writes the same files as {names[stem]} (both are named {stem!r}); "
+                             f"run them separately with --name", path)
+        names[stem] = path
+
+
+def _with_progress(outcomes, total: int):
+    """Collect outcomes with a progress bar on stderr (when there is more than one mesh)."""
+    from tqdm import tqdm
+
+    with tqdm(total=total, unit="mesh", disable=total < 2, file=sys.stderr) as bar:
+        collected = []
+        for outcome in outcomes:
+            collected.append(outcome)
+            bar.update(1)
+        return collected
+
+
+def _print_outcomes(outcomes) -> int:
+    """One line per mesh (warnings and errors on stderr); the number of failures."""
+    failed = 0
+    for outcome in sorted(outcomes, key=lambda o: o.path):
+        for note in outcome.notes:
+            click.echo(f"kpgen: {outcome.name}: {note}", err=True)
+        for warning in outcome.warnings:
+            click.echo(f"kpgen: warning: {outcome.name}: {warning}", err=True)
+        if outcome.error:
+            failed += 1
+            click.echo(f"kpgen: error: {outcome.error}", err=True)
+            continue
+        s = outcome.summary
+        click.echo(f"{outcome.name}: {s['keypoints']} keypoints ({s['method']}), held-out repeatability "
+                   f"{s['repeatability']:.3f} vs plain FPS {s['baseline']:.3f}, {s['seconds']:.2f} s -> "
+                   f"{Path(outcome.files[0]).parent}")
+    return failed
+
+
+@main.command("info")
+@click.option("--mesh", required=True, type=click.Path(path_type=Path), help="Mesh file.")
+@click.option("--units", default="auto", show_default=True, type=click.Choice(["auto", "m", "mm"]))
+def info_command(mesh, units):
+    """Print a mesh's units, size, diameter, appearance and BOP models_info entry as JSON."""
+    from kpgen.mesh import load_model
+
+    model = load_model(mesh, units=units)
+    extent = model.bbox_max - model.bbox_min
+    info = {
+        "path": str(model.path),
+        "name": model.name,
+        "units": model.units,
+        "notes": list(model.notes),
+        "size_m": extent.tolist(),
+        "diameter_m": model.diameter,
+        "vertices": len(model.vertices),
+        "faces": len(model.faces),
+        "textured": model.textured,
+        "texture_sizes": [list(p.texture.shape[1::-1]) for p in model.parts if p.textured],
+        "vertex_colors": any(p.colors is not None for p in model.parts),
+        "sha256": model.mesh_hash,
+        "models_info": model.bop_info(),
+    }
+    click.echo(json.dumps(info, indent=2))
+
+
+@main.command("examples")
+@click.argument("out_dir", type=click.Path(path_type=Path))
+@click.option("--seed", default=0, show_default=True, type=int)
+def examples_command(out_dir, seed):
+    """Write the built-in textured example objects (a labelled can, a printed box) as GLB files."""
+    from kpgen.examples import write_examples
+    from kpgen.keypoint_io import prepare_output_dir
+
+    for path in write_examples(prepare_output_dir(out_dir), seed=seed):
+        click.echo(str(path))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""Camera and pose geometry in the OpenCV convention (x right, y down, z forward; metres).
+
+A pose maps object to camera coordinates: ``X_cam = R @ X_obj + t``, stored as a 4x4 matrix
+``T`` or a 3x4 ``[R|t]``.
+"""
+
+import numpy as np
+
+
+def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """The 3x3 pinhole matrix K, float64."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def square_intrinsics(size: int, fov_deg: float = 40.0) -> np.ndarray:
+    """K of a square ``size`` x ``size`` image with the given full field of view, centred."""
+    f = 0.5 * size / np.tan(np.radians(fov_deg) / 2.0)
+    c = (size - 1) / 2.0
+    return intrinsics(f, f, c, c)
+
+
+def to_homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3,3) rotation and (3,) translation -> (4,4) rigid transform."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.ravel(t)
+    return T
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    """Inverse of a (4,4) rigid transform."""
+    R, t = T[:3, :3], T[:3, 3]
+    return to_homogeneous(R.T, -R.T @ t)
+
+
+def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4,4) or (3,4) rigid transform to (N,3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def project(K: np.ndarray, T: np.ndarray, points: np.ndarray):
+    """Project (N,3) object points with pose T (object to camera).
+
+    Returns ``(uv, z)``: (N,2) pixel coordinates (pixel centres at integers, as OpenCV)
+    and (N,) depth in metres along the optical axis.
+    """
+    cam = transform(T, points)
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (cam[:, :2] / z[:, None]) @ K[:2, :2].T + K[:2, 2]
+    return uv, z
+
+
+def pixel_rays(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Camera-frame ray directions (N,3), z = 1, through (N,2) sub-pixel positions."""
+    uv1 = np.column_stack([uv, np.ones(len(uv))])
+    return uv1 @ np.linalg.inv(K).T
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """Object-to-camera pose (4,4) of an OpenCV camera at ``eye`` looking at ``target``.
+
+    ``eye``, ``target`` and ``up`` are in the object frame. The image's "up" (-y) follows
+    ``up`` projected onto the image plane; when the view is parallel to ``up``, the object's
+    y axis is used instead.
+    """
+    eye, target, up = (np.asarray(v, dtype=float) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    if abs(np.dot(z, up / np.linalg.norm(up))) > 0.999:
+        up = np.array([0.0, 1.0, 0.0])
+    x = np.cross(z, -up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R_cam_to_obj = np.column_stack([x, y, z])
+    return invert(to_homogeneous(R_cam_to_obj, eye))
+
+
+# OpenCV camera axes -> OpenGL camera axes (y up, looking down -z).
+CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -1,0 +1,205 @@
+"""SIFT-FPS keypoint selection on rendered views of one object.
+
+1. Every detection of every selection view is lifted onto the surface (object frame).
+2. Lifted points closer than a merge radius form one surface cluster, a candidate,
+   represented by its strongest detection (an exact surface point).
+3. Each candidate is scored by its multi-view repeatability (in how many of the views that
+   could detect it, it was detected within ``radius_px``) and its detector response.
+4. FPS, weighted by the score, spreads N keypoints over the well-scored candidates.
+
+The same repeatability measure, on held-out views that selection never saw, compares the
+result with plain FPS on the surface (the baseline). Rendering lives in `kpgen.render`; this
+module works on `View` data only.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from kpgen.detect import Detections
+from kpgen.fps import farthest_point_sampling
+from kpgen.mesh import sample_surface
+
+
+@dataclass
+class View:
+    """One rendered view: pose (4,4) object to camera, K (3,3), image size in pixels,
+    ``allowed`` (H,W) bool where detections may lie, the detections, and optionally its RGB."""
+
+    pose: np.ndarray
+    K: np.ndarray
+    width: int
+    height: int
+    allowed: np.ndarray
+    detections: Detections
+    rgb: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SelectSettings:
+    """Knobs of the selection; lengths as fractions of the object diameter."""
+
+    n: int = 8
+    radius_px: float = 3.0
+    merge_fraction: float = 0.01
+    min_views: int = 3
+    edge_tolerance: float = 0.01
+    surface_samples: int = 10000
+    seed: int = 0
+
+
+@dataclass
+class Selection:
+    """The outcome: keypoints (n,3) m in the object frame, with per-keypoint figures, and
+    the plain-FPS baseline (n,3). ``fallback`` is True when texture was too poor and the
+    keypoints are the geometric baseline."""
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    repeatability: np.ndarray
+    responses: np.ndarray
+    baseline: np.ndarray
+    fallback: bool
+    stats: dict
+    warnings: list = field(default_factory=list)
+
+
+def lift_detections(caster, views, edge_tolerance: float):
+    """Object-frame points (M,3), responses (M,) and view indices (M,) of all liftable detections."""
+    points, responses, view_ids = [], [], []
+    for index, view in enumerate(views):
+        if len(view.detections) == 0:
+            continue
+        lifted, valid = caster.lift(view.K, view.pose, view.detections.uv, edge_tolerance)
+        points.append(lifted[valid])
+        responses.append(view.detections.response[valid])
+        view_ids.append(np.full(int(valid.sum()), index))
+    if not points:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=int)
+    return np.concatenate(points), np.concatenate(responses), np.concatenate(view_ids)
+
+
+def merge_into_clusters(points: np.ndarray, responses: np.ndarray, radius: float):
+    """Greedy clustering, strongest first: each unclaimed point claims its unclaimed
+    neighbours within ``radius``. Returns (representative indices (C,), label per point (M,))."""
+    order = np.lexsort((np.arange(len(points)), -responses))
+    neighbours = cKDTree(points).query_ball_point(points, radius)
+    label = np.full(len(points), -1)
+    representatives = []
+    for i in order:
+        if label[i] >= 0:
+            continue
+        members = [j for j in neighbours[i] if label[j] < 0]
+        label[members] = len(representatives)
+        representatives.append(i)
+    return np.array(representatives, dtype=int), label
+
+
+def view_hits(caster, views, points: np.ndarray, radius_px: float):
+    """For each view and point: could the view detect it, and did it?
+
+    A view "sees" a point when the point is unoccluded, inside the image and inside the
+    view's ``allowed`` region; it "hits" it when a detection lies within ``radius_px``.
+    Returns two (V,N) bool arrays (seen, hit).
+    """
+    seen = np.zeros((len(views), len(points)), dtype=bool)
+    hit = np.zeros_like(seen)
+    for index, view in enumerate(views):
+        visible, uv = caster.visible(view.K, view.pose, points, view.width, view.height)
+        pixel = np.clip(np.rint(np.nan_to_num(uv)).astype(int), 0, [view.width - 1, view.height - 1])
+        visible &= view.allowed[pixel[:, 1], pixel[:, 0]]
+        seen[index] = visible
+        if len(view.detections) and visible.any():
+            distance, _ = cKDTree(view.detections.uv).query(uv[visible], distance_upper_bound=radius_px)
+            hit[index, visible] = np.isfinite(distance)
+    return seen, hit
+
+
+def repeatability(seen: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    """(N,) fraction of the views that see each point in which it was detected; 0 when none sees it."""
+    count = seen.sum(axis=0)
+    return np.where(count > 0, hit.sum(axis=0) / np.maximum(count, 1), 0.0)
+
+
+def score(repeat: np.ndarray, responses: np.ndarray) -> np.ndarray:
+    """(N,) score in [0,1]: repeatability, scaled by 0.5-1.0 with the response's rank among the candidates."""
+    rank = np.argsort(np.argsort(responses, kind="stable"), kind="stable")
+    return repeat * (0.5 + 0.5 * rank / max(len(responses) - 1, 1))
+
+
+def spread(points: np.ndarray) -> float:
+    """Mean distance from each of (N,3) points to its nearest other point, metres."""
+    distance, _ = cKDTree(points).query(points, k=2)
+    return float(distance[:, 1].mean())
+
+
+def select_keypoints(model, caster, views, lifted, settings: SelectSettings) -> Selection:
+    """Choose ``settings.n`` SIFT-FPS keypoints of ``model`` from its selection ``views``;
+    ``lifted`` is what `lift_detections` made of them."""
+    n = settings.n
+    rng = np.random.default_rng(settings.seed)
+    surface = sample_surface(model, settings.surface_samples, rng)
+    baseline = surface[farthest_point_sampling(surface, n, start="center")]
+
+    points, responses, _ = lifted
+    stats = {"detections": int(sum(len(v.detections) for v in views)), "lifted": len(points)}
+    notes = []
+    if len(points):
+        reps, labels = merge_into_clusters(points, responses, settings.merge_fraction * model.diameter)
+        candidates = points[reps]
+        cluster_response = np.bincount(labels, weights=responses) / np.bincount(labels)
+        seen, hit = view_hits(caster, views, candidates, settings.radius_px)
+        repeat = repeatability(seen, hit)
+        eligible = (seen.sum(axis=0) >= settings.min_views) & (hit.sum(axis=0) >= 2)
+    else:
+        candidates, cluster_response, repeat = np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+        eligible = np.zeros(0, dtype=bool)
+    stats.update(candidates=len(candidates), repeatable_candidates=int(eligible.sum()))
+
+    if eligible.sum() < n:
+        notes.append(
+            f"only {int(eligible.sum())} repeatable keypoint candidates for -n {n} "
+            f"(texture too poor for this detector); falling back to plain FPS on the surface")
+        return Selection(baseline, np.zeros(n), np.zeros(n), np.zeros(n), baseline, True, stats, notes)
+    if eligible.sum() < 3 * n:
+        notes.append(f"only {int(eligible.sum())} repeatable candidates for -n {n}; "
+                     f"keypoints may bunch together")
+
+    index = np.nonzero(eligible)[0]
+    s = score(repeat[index], cluster_response[index])
+    keep = min(len(index), max(3 * n, int(np.sum(s >= np.median(s)))))
+    order = np.argsort(-s, kind="stable")[:keep]
+    best, best_score = index[order], s[order]
+    pick = farthest_point_sampling(candidates[best], n, start="center", weights=best_score)
+    chosen = best[pick]
+    stats["well_scored_candidates"] = int(keep)
+    stats["spread_vs_plain_fps"] = spread(candidates[chosen]) / spread(baseline) if n > 1 else 1.0
+    if stats["spread_vs_plain_fps"] < 0.5:
+        notes.append(f"keypoints cover the object unevenly (spread "
+                     f"{stats['spread_vs_plain_fps']:.2f} of plain FPS): its texture is concentrated")
+    return Selection(
+        keypoints=candidates[chosen],
+        scores=best_score[pick],
+        repeatability=repeat[chosen],
+        responses=cluster_response[chosen],
+        baseline=baseline,
+        fallback=False,
+        stats=stats,
+        warnings=notes,
+    )
+
+
+def holdout_report(caster, views, selection: Selection, radius_px: float) -> dict:
+    """Repeatability of the keypoints and of the baseline on held-out ``views``.
+
+    Per point: the fraction of the held-out views that see it in which a detection lies
+    within ``radius_px`` (0 for a point no held-out view sees), and the mean over points.
+    """
+    report = {"views": len(views), "radius_px": radius_px}
+    for key, points in (("keypoints", selection.keypoints), ("baseline", selection.baseline)):
+        seen, hit = view_hits(caster, views, points, radius_px)
+        per_point = repeatability(seen, hit)
+        report[key] = {"per_point": per_point.tolist(), "seen_views": seen.sum(axis=0).tolist(),
+                       "mean": float(per_point.mean())}
+    return report

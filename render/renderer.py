@@ -1,0 +1,245 @@
+"""Offscreen RGB-D rendering of posed object models with pyrender.
+
+One GL context serves every view and every object: meshes and textures are uploaded once
+per model and stay on the GPU; a render only moves nodes and the camera. Poses and K are in
+the OpenCV convention; the conversion to OpenGL happens here and nowhere else.
+
+Each render makes two passes: a colour pass (4x multisampled, antialiased RGB) and a
+segmentation pass without multisampling, whose depth and instance ids are exact at pixel
+centres.
+"""
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from kpgen.errors import SetupError
+from kpgen.geometry import CV_TO_GL, transform
+
+GL_PLATFORMS = ("egl", "osmesa")
+GL_PACKAGES = {
+    "egl": "libegl1 libegl-mesa0 libgl1-mesa-dri (Debian/Ubuntu) or the NVIDIA driver",
+    "osmesa": "libosmesa6 (Debian/Ubuntu) and PyOpenGL>=3.1.7",
+}
+
+
+@dataclass
+class RenderResult:
+    """rgb (H,W,3) uint8; depth (H,W) float32 metres, 0 = background;
+    instance (H,W) uint8, 0 = background, i = the i-th instance passed in (1-based)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    instance: np.ndarray
+
+
+@dataclass(frozen=True)
+class Light:
+    """A light in the camera frame (OpenCV axes).
+
+    kind "directional" shines along ``vector`` (a direction); "point" sits at ``vector``
+    (metres). colour RGB in [0,1]; intensity in pyrender's units (W/m^2 or candela-like).
+    """
+
+    kind: str
+    vector: tuple
+    color: tuple = (1.0, 1.0, 1.0)
+    intensity: float = 3.0
+
+
+def _import_pyrender(gl: str):
+    """Import pyrender for the chosen GL platform, or raise `SetupError` with what to install."""
+    if gl not in GL_PLATFORMS:
+        raise SetupError(f"unknown GL platform {gl!r}; use one of {', '.join(GL_PLATFORMS)}")
+    current = os.environ.setdefault("PYOPENGL_PLATFORM", gl)
+    if current != gl:
+        import sys
+
+        if "OpenGL" in sys.modules:
+            raise SetupError(f"OpenGL is already loaded for {current!r} in this process; cannot switch to {gl!r}")
+        os.environ["PYOPENGL_PLATFORM"] = gl
+    try:
+        import pyrender
+    except Exception as error:
+        raise SetupError(f"cannot load pyrender for {gl} ({error}); install {GL_PACKAGES[gl]}") from None
+    return pyrender
+
+
+class Renderer:
+    """Renders lists of (model, pose) instances; one GL context for its whole life.
+
+    Use as a context manager or call `close()`. Not thread-safe; one per process.
+    """
+
+    def __init__(self, gl: str = "egl"):
+        self.gl = gl
+        self._pyrender = _import_pyrender(gl)
+        self._offscreen = None
+        self._scene = self._pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=[0.0] * 3)
+        self._slots = {}  # id(model) -> (model, [pyrender.Node, ...]): one node per instance slot
+        self._textures = {}  # id(part) -> pyrender.Texture, shared by that part's slots
+        self._camera_node = None
+        self._light_nodes = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        if self._offscreen is not None:
+            self._offscreen.delete()
+            self._offscreen = None
+
+    def render(self, instances, K: np.ndarray, width: int, height: int, lit: bool = False,
+               lights=(), ambient: float = 0.3, background=(0, 0, 0)) -> RenderResult:
+        """Render ``instances``, a list of ``(ObjectModel, pose)`` with 4x4 object-to-camera poses.
+
+        Unlit (default) shows textures and vertex colours exactly as they are; lit shades
+        them with ``lights`` (a list of `Light`) plus ``ambient`` white light. ``background``
+        is an RGB uint8 triple.
+        """
+        pyrender = self._pyrender
+        self._ensure_context(width, height)
+        nodes = self._place_instances(instances)
+        self._place_camera(instances, K, width, height)
+        self._place_lights(lights if lit else ())
+        self._scene.ambient_light = np.full(3, ambient if lit else 0.0)
+        self._scene.bg_color = np.append(np.asarray(background, dtype=float) / 255.0, 1.0)
+
+        flags = pyrender.RenderFlags.SKIP_CULL_FACES
+        if not lit:
+            flags |= pyrender.RenderFlags.FLAT
+        rgb, _ = self._offscreen.render(self._scene, flags=flags)
+
+        seg_map = {node: (index, 0, 0) for index, node in enumerate(nodes, start=1)}
+        seg, depth = self._offscreen.render(
+            self._scene, flags=pyrender.RenderFlags.SEG | pyrender.RenderFlags.SKIP_CULL_FACES,
+            seg_node_map=seg_map)
+        return RenderResult(np.ascontiguousarray(rgb[..., :3]), depth.astype(np.float32),
+                            np.ascontiguousarray(seg[..., 0]))
+
+    # -- scene management -------------------------------------------------------------
+
+    def _ensure_context(self, width: int, height: int):
+        if self._offscreen is None:
+            try:
+                self._offscreen = self._pyrender.OffscreenRenderer(width, height)
+            except Exception as error:
+                raise SetupError(
+                    f"no working {self.gl.upper()} GL context ({type(error).__name__}); "
+                    f"install {GL_PACKAGES[self.gl]}, or try --gl "
+                    f"{'osmesa' if self.gl == 'egl' else 'egl'}") from None
+        elif (self._offscreen.viewport_width, self._offscreen.viewport_height) != (width, height):
+            self._offscreen.viewport_width, self._offscreen.viewport_height = width, height
+
+    def _place_instances(self, instances):
+        """Show one slot per instance at its pose, hide every other slot; the shown nodes in order."""
+        for _, nodes in self._slots.values():
+            for node in nodes:
+                node.mesh.is_visible = False
+        used, shown = {}, []
+        for model, pose in instances:
+            slot = used.get(id(model), 0)
+            used[id(model)] = slot + 1
+            node = self._slot_node(model, slot)
+            node.mesh.is_visible = True
+            self._scene.set_pose(node, CV_TO_GL @ np.asarray(pose, dtype=float))
+            shown.append(node)
+        return shown
+
+    def _slot_node(self, model, slot: int):
+        entry = self._slots.setdefault(id(model), (model, []))
+        nodes = entry[1]
+        while len(nodes) <= slot:
+            node = self._pyrender.Node(mesh=self._make_mesh(model), matrix=np.eye(4))
+            self._scene.add_node(node)
+            nodes.append(node)
+        return nodes[slot]
+
+    def _make_mesh(self, model):
+        pyrender = self._pyrender
+        primitives = []
+        for part in model.parts:
+            normals = _vertex_normals(part.vertices, part.faces)
+            material = pyrender.MetallicRoughnessMaterial(
+                baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0, roughnessFactor=0.8,
+                alphaMode="OPAQUE", doubleSided=True,
+                baseColorTexture=self._texture(part) if part.textured else None)
+            colors = None
+            if not part.textured:
+                colors = (part.colors / 255.0 if part.colors is not None
+                          else np.full((len(part.vertices), 3), 0.7))
+            primitives.append(pyrender.Primitive(
+                positions=part.vertices.astype(np.float32), normals=normals.astype(np.float32),
+                indices=part.faces.astype(np.uint32),
+                texcoord_0=part.uv.astype(np.float32) if part.textured else None,
+                color_0=None if colors is None else colors.astype(np.float32),
+                material=material))
+        return self._pyrender.Mesh(primitives=primitives, is_visible=False)
+
+    def _texture(self, part):
+        if id(part) not in self._textures:
+            self._textures[id(part)] = self._pyrender.Texture(source=part.texture, source_channels="RGB")
+        return self._textures[id(part)]
+
+    def _place_camera(self, instances, K, width, height):
+        """An intrinsics camera at the origin; near and far planes bracket the instances."""
+        znear, zfar = _depth_range(instances)
+        # OpenCV puts pixel centres at integers, OpenGL at integer + 0.5.
+        camera = self._pyrender.IntrinsicsCamera(
+            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar)
+        if self._camera_node is not None:
+            self._scene.remove_node(self._camera_node)
+        self._camera_node = self._scene.add(camera, pose=np.eye(4))
+
+    def _place_lights(self, lights):
+        pyrender = self._pyrender
+        for node in self._light_nodes:
+            self._scene.remove_node(node)
+        self._light_nodes = []
+        for light in lights:
+            pose = np.eye(4)
+            vector = np.asarray(light.vector, dtype=float)
+            if light.kind == "directional":
+                pose[:3, :3] = _rotation_with_z(-(CV_TO_GL[:3, :3] @ vector))
+                node = pyrender.DirectionalLight(color=light.color, intensity=light.intensity)
+            elif light.kind == "point":
+                pose[:3, 3] = CV_TO_GL[:3, :3] @ vector
+                node = pyrender.PointLight(color=light.color, intensity=light.intensity)
+            else:
+                raise ValueError(f"unknown light kind {light.kind!r}")
+            self._light_nodes.append(self._scene.add(node, pose=pose))
+
+
+def _depth_range(instances):
+    """(znear, zfar) in metres that contain every instance's bounding sphere."""
+    if not instances:
+        return 0.01, 10.0
+    near, far = np.inf, 0.0
+    for model, pose in instances:
+        z = transform(np.asarray(pose, dtype=float), model.center[None])[0, 2]
+        near, far = min(near, z - model.radius), max(far, z + model.radius)
+    return max(0.5 * near, 1e-3), max(2.0 * far, 0.1)
+
+
+def _rotation_with_z(z: np.ndarray) -> np.ndarray:
+    """A rotation matrix whose third column is the unit vector along ``z``."""
+    z = z / np.linalg.norm(z)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V,3)."""
+    face_normals = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                            vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    normals = np.zeros_like(vertices)
+    for i in range(3):
+        np.add.at(normals, faces[:, i], face_normals)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
