@@ -69,7 +69,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     z /= np.linalg.norm(z)
     if abs(np.dot(z, up / np.linalg.norm(up))) > 0.999:
         up = np.array([0.0, 1.0, 0.0])
-    x = np.cross(z, -up)
+    x = np.cross(z, up)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R_cam_to_obj = np.column_stack([x, y, z])

@@ -47,8 +47,9 @@ def package_versions() -> dict:
     return versions
 
 
-def build_record(model, selection, report: dict, settings: dict, timings: dict) -> dict:
-    """The JSON record of one run: keypoints with their figures, the baseline, settings, provenance."""
+def build_record(model, selection, report: dict, settings: dict) -> dict:
+    """The JSON record of one run: keypoints with their figures, the baseline, settings,
+    provenance. No timings, so that the same inputs and seed give the same bytes."""
     held_kp, held_base = report["keypoints"], report["baseline"]
     keypoints = [
         {"xyz": p.tolist(), "score": float(s), "repeatability_selection": float(r),
@@ -79,7 +80,6 @@ def build_record(model, selection, report: dict, settings: dict, timings: dict) 
         "warnings": list(selection.warnings),
         "notes": list(model.notes),
         "settings": settings,
-        "timings_s": timings,
         "versions": package_versions(),
     }
 

@@ -49,8 +49,9 @@ class SurfaceCaster:
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
         z_centre = self.depth_at(K, pose, uv)
         z_around = self.depth_at(K, pose, (uv[:, None, :] + _NEIGHBOURS).reshape(-1, 2)).reshape(-1, 4)
-        bend = np.maximum(np.abs(z_around[:, 0] + z_around[:, 1] - 2 * z_centre),
-                          np.abs(z_around[:, 2] + z_around[:, 3] - 2 * z_centre))
+        with np.errstate(invalid="ignore"):  # misses are inf; they fail the validity test anyway
+            bend = np.maximum(np.abs(z_around[:, 0] + z_around[:, 1] - 2 * z_centre),
+                              np.abs(z_around[:, 2] + z_around[:, 3] - 2 * z_centre))
         valid = np.isfinite(z_centre) & np.all(np.isfinite(z_around), axis=1)
         valid &= np.where(valid, bend, np.inf) <= edge_tolerance * self.diameter
         cam_points = pixel_rays(K, uv) * np.where(valid, z_centre, 0.0)[:, None]

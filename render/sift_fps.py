@@ -142,7 +142,7 @@ def write_result(result: JobResult, out_dir, vis: bool = False) -> list:
     model, selection = result.model, result.selection
     settings = asdict(result.settings)
     settings["selection"] = asdict(result.settings.select_settings())
-    record = build_record(model, selection, result.report, settings, result.timings)
+    record = build_record(model, selection, result.report, settings)
     picture = None
     if vis:
         report = result.report

@@ -1,0 +1,32 @@
+"""Shared fixtures: the real test assets of ../shared/assets and one GL context per session."""
+
+from pathlib import Path
+
+import pytest
+
+ASSETS = Path(__file__).resolve().parents[1].parent / "shared" / "assets"
+LMO = ASSETS / "bop_lmo_mini"
+
+SHARED_MESHES = {
+    "ape": LMO / "models" / "obj_000001.ply",
+    "can": LMO / "models" / "obj_000005.ply",
+    "duck": LMO / "models" / "obj_000009.ply",
+    "banana": ASSETS / "meshes" / "ycb_banana" / "textured_simple_reoriented.obj",
+    "fuze": ASSETS / "meshes" / "fuze" / "fuze.obj",
+    "gltf_duck": ASSETS / "meshes" / "duck" / "Duck.glb",
+}
+
+
+def asset(path: Path) -> Path:
+    """``path`` if the shared assets are here, else skip the test saying why."""
+    if not path.exists():
+        pytest.skip(f"shared test asset {path} is absent (../shared/assets is not checked out)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def renderer():
+    from kpgen.render.renderer import Renderer
+
+    with Renderer() as r:
+        yield r
