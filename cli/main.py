@@ -65,9 +65,10 @@ def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, s
 
     paths = list(meshes) + (find_meshes(mesh_dir) if mesh_dir else [])
     if not paths:
-        raise click.UsageError("give --mesh PATH or --mesh-dir DIR")
+        raise InputError("select: give --mesh PATH or --mesh-dir DIR")
     if name and len(paths) > 1:
-        raise click.UsageError("--name needs exactly one mesh")
+        raise InputError(f"--name {name!r} needs exactly one mesh, got {len(paths)}: "
+                         + ", ".join(str(p) for p in paths))
     for path in paths:
         if not Path(path).is_file():
             raise InputError("no such file", path)

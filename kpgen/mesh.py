@@ -158,8 +158,10 @@ def load_model(path, units: str = "auto", name: str | None = None) -> ObjectMode
     raw_faces = sum(len(p.faces) for p in raw_parts)
     if raw_faces == 0:
         raise InputError("mesh has no faces", path)
-    if all(triangle_areas(p.vertices, p.faces).sum() <= 0 for p in raw_parts):
-        raise InputError("degenerate mesh: every face has zero area", path)
+    extent = np.ptp(raw_vertices, axis=0)
+    area = sum(triangle_areas(p.vertices, p.faces).sum() for p in raw_parts)
+    if area <= 1e-6 * float(extent @ extent):  # float32 rounding gives collinear faces tiny areas
+        raise InputError("degenerate mesh: its faces have no area (collinear or repeated vertices)", path)
 
     raw_diameter = exact_diameter(raw_vertices)
     scale, units, notes = _choose_scale(path, raw_diameter, units)

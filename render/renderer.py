@@ -69,15 +69,20 @@ def _import_pyrender(gl: str):
 class Renderer:
     """Renders lists of (model, pose) instances; one GL context for its whole life.
 
-    Use as a context manager or call `close()`. Not thread-safe; one per process.
+    The GPU copies of the ``max_models`` most recently rendered models are kept; older ones
+    are freed (or call `forget`). Use as a context manager or call `close()`. Not
+    thread-safe; one per process.
     """
 
-    def __init__(self, gl: str = "egl"):
+    def __init__(self, gl: str = "egl", max_models: int = 16):
         self.gl = gl
+        self.max_models = max_models
         self._pyrender = _import_pyrender(gl)
         self._offscreen = None
         self._scene = self._pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=[0.0] * 3)
-        self._slots = {}  # id(model) -> (model, [pyrender.Node, ...]): one node per instance slot
+        # id(model) -> (model, [pyrender.Node, ...]), one node per instance slot, least recent first.
+        # Holding the model keeps its id from being reused while it is cached.
+        self._slots = {}
         self._textures = {}  # id(part) -> pyrender.Texture, shared by that part's slots
         self._camera_node = None
         self._light_nodes = []
@@ -87,6 +92,16 @@ class Renderer:
 
     def __exit__(self, *exc):
         self.close()
+
+    def forget(self, model):
+        """Free the GPU copy of ``model`` (it is uploaded again if rendered later)."""
+        entry = self._slots.pop(id(model), None)
+        if entry is None:
+            return
+        for node in entry[1]:
+            self._scene.remove_node(node)
+        for part in model.parts:
+            self._textures.pop(id(part), None)
 
     def close(self):
         if self._offscreen is not None:
@@ -151,7 +166,10 @@ class Renderer:
         return shown
 
     def _slot_node(self, model, slot: int):
-        entry = self._slots.setdefault(id(model), (model, []))
+        entry = self._slots.pop(id(model), None) or (model, [])
+        self._slots[id(model)] = entry  # now the most recently used
+        while len(self._slots) > self.max_models:
+            self.forget(next(iter(self._slots.values()))[0])
         nodes = entry[1]
         while len(nodes) <= slot:
             node = self._pyrender.Node(mesh=self._make_mesh(model), matrix=np.eye(4))

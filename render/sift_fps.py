@@ -183,6 +183,7 @@ def run_and_write(path, settings: JobSettings, name, out_dir, vis: bool, gl: str
                 _worker_renderer = Renderer(gl)
             renderer = _worker_renderer
         result = run_job(path, settings, renderer, name=name)
+        renderer.forget(result.model)
         files = write_result(result, out_dir, vis)
     except KpgenError as error:
         return Outcome(str(path), name or "", error=str(error))

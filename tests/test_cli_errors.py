@@ -142,10 +142,6 @@ def test_degenerate_mesh_collinear_on_an_axis(tmp_path):
     select_fails(tmp_path, path, ["degenerate", "zero area"])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: load_model's zero-area test is `area <= 0` exactly; collinear vertices off the axes give "
-    "floating-point cross products of ~1e-20 m^2, so the mesh passes, select exits 0 and writes "
-    "6 files of plain-FPS 'keypoints' lying on a line (only a 'texture too poor' warning)."))
 def test_degenerate_mesh_collinear_in_general_direction(tmp_path):
     path = tmp_path / "needle.ply"
     direction = np.array([0.013, 0.027, 0.031])
@@ -230,10 +226,6 @@ def test_name_with_two_meshes_fails_cleanly(name_with_two_meshes):
     assert leftovers(out) == [] and not out.exists()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "--name with two meshes raises click.UsageError: stderr is three lines "
-    "('Usage: ...', 'Try ... --help ...', 'Error: --name needs exactly one mesh'), "
-    "no 'kpgen: error' line, and neither mesh is named."))
 def test_name_with_two_meshes_one_kpgen_error_line(name_with_two_meshes):
     result, a, b, out = name_with_two_meshes
     assert_clean_failure(result, out, [a.name, b.name], ["--name"])
