@@ -34,23 +34,23 @@ MESHES = {
 
 def measure_one(path: Path, runs: int) -> dict:
     """Run the job ``runs`` times in this process; median stage times, memory, repeatability."""
-    from kpgen.render.renderer import Renderer
+    from kpgen.render.renderer import shared_renderer
     from kpgen.render.sift_fps import JobSettings, camera_setup, run_job, selection_poses
     from kpgen.timing import peak_rss_mb
 
     settings = JobSettings()
     views = settings.views + settings.holdout_views
-    with Renderer() as renderer:
-        results = [run_job(path, settings, renderer) for _ in range(runs)]
-        model = results[0].model
-        K, distance = camera_setup(model, settings)
-        poses = selection_poses(model, settings, distance)
-        render_only = []
-        for _ in range(runs):
-            start = time.perf_counter()
-            for pose in poses:
-                renderer.render([(model, pose)], K, settings.image_size, settings.image_size)
-            render_only.append((time.perf_counter() - start) / len(poses))
+    renderer = shared_renderer()
+    results = [run_job(path, settings, renderer) for _ in range(runs)]
+    model = results[0].model
+    K, distance = camera_setup(model, settings)
+    poses = selection_poses(model, settings, distance)
+    render_only = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        for pose in poses:
+            renderer.render([(model, pose)], K, settings.image_size, settings.image_size)
+        render_only.append((time.perf_counter() - start) / len(poses))
     stages = {stage: statistics.median(r.timings.get(stage, 0.0) for r in results)
               for stage in results[0].timings}
     wall = statistics.median(r.wall_s for r in results)

@@ -163,5 +163,17 @@ def examples_command(out_dir, seed):
         click.echo(str(path))
 
 
+def _register_subcommands():
+    """Command groups that live in their own modules."""
+    from kpgen.cli.scenes import fill_depth_command, scenes
+    from kpgen.cli.shards import shards
+
+    main.add_command(scenes)
+    main.add_command(shards)
+    main.add_command(fill_depth_command)
+
+
+_register_subcommands()
+
 if __name__ == "__main__":
     main()

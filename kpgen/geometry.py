@@ -78,3 +78,42 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
 
 # OpenCV camera axes -> OpenGL camera axes (y up, looking down -z).
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H,W,3) float32 camera-frame points (m) of an (H,W) depth map in metres (0 gives 0)."""
+    h, w = depth.shape
+    u = (np.arange(w, dtype=np.float32) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h, dtype=np.float32) - K[1, 2]) / K[1, 1]
+    z = depth.astype(np.float32)
+    return np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+
+
+def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H,W,3) float32 unit surface normals of an (H,W) depth map (m), camera frame, facing the camera.
+
+    From the depth gradient (central differences): for a pinhole camera the cross product
+    of the surface's pixel derivatives is proportional to
+    ``(fx dz/du, fy dz/dv, -(z + fx dz/du x' + fy dz/dv y'))`` with ``x' = (u - cx) / fx``
+    and ``y' = (v - cy) / fy``. Where a neighbour has no reading the normal points back
+    along the viewing ray.
+    """
+    z = depth.astype(np.float32)
+    h, w = z.shape
+    fx, fy = np.float32(K[0, 0]), np.float32(K[1, 1])
+    x = (np.arange(w, dtype=np.float32) - np.float32(K[0, 2])) / fx
+    y = (np.arange(h, dtype=np.float32) - np.float32(K[1, 2])) / fy
+    zu, zv = np.zeros_like(z), np.zeros_like(z)
+    zu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * 0.5
+    zv[1:-1] = (z[2:] - z[:-2]) * 0.5
+    present = z > 0
+    complete = np.zeros_like(present)
+    complete[1:-1, 1:-1] = (present[1:-1, 1:-1] & present[1:-1, 2:] & present[1:-1, :-2]
+                            & present[2:, 1:-1] & present[:-2, 1:-1])
+    gu, gv = fx * zu, fy * zv
+    n = np.stack([gu, gv, -(z + gu * x[None, :] + gv * y[:, None])], axis=-1)
+    ray = np.stack([np.broadcast_to(-x[None, :], (h, w)), np.broadcast_to(-y[:, None], (h, w)),
+                    np.full((h, w), -1.0, np.float32)], axis=-1)
+    n = np.where(complete[..., None], n, ray)
+    n *= (1.0 / np.maximum(np.sqrt(np.einsum("ijk,ijk->ij", n, n)), 1e-20))[..., None]
+    return n

@@ -151,33 +151,37 @@ def load_model(path, units: str = "auto", name: str | None = None) -> ObjectMode
         raise InputError("no such file", path)
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"unknown mesh format {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}", path)
-    raw_parts = _read_parts(path)
+    return _build_model(_read_parts(path), path, units, name or path.name.split(".")[0],
+                        hash_mesh_files(path))
+
+
+def model_from_trimesh(mesh: trimesh.Trimesh, name: str) -> ObjectModel:
+    """An `ObjectModel` of an in-memory trimesh in metres (distractors, tables); its hash
+    covers the geometry and appearance arrays."""
+    part = _part_from_trimesh(mesh)
+    digest = hashlib.sha256()
+    for array in (part.vertices, part.faces, part.colors, part.uv, part.texture):
+        if array is not None:
+            digest.update(np.ascontiguousarray(array).tobytes())
+    return _build_model([part], Path(f"<{name}>"), "m", name, digest.hexdigest())
+
+
+def _build_model(raw_parts, path: Path, units: str, name: str, mesh_hash: str) -> ObjectModel:
+    """Check the parts, settle the units and make the model."""
     raw_vertices = np.concatenate([p.vertices for p in raw_parts])
     if not np.all(np.isfinite(raw_vertices)):
         raise InputError("mesh has non-finite vertex coordinates", path)
-    raw_faces = sum(len(p.faces) for p in raw_parts)
-    if raw_faces == 0:
+    if sum(len(p.faces) for p in raw_parts) == 0:
         raise InputError("mesh has no faces", path)
     extent = np.ptp(raw_vertices, axis=0)
     area = sum(triangle_areas(p.vertices, p.faces).sum() for p in raw_parts)
     if area <= 1e-6 * float(extent @ extent):  # float32 rounding gives collinear faces tiny areas
         raise InputError("degenerate mesh: its faces have no area (collinear or repeated vertices)", path)
-
     raw_diameter = exact_diameter(raw_vertices)
     scale, units, notes = _choose_scale(path, raw_diameter, units)
-    parts = tuple(
-        MeshPart(p.vertices * scale, p.faces, p.colors, p.uv, p.texture) for p in raw_parts
-    )
-    return ObjectModel(
-        name=name or path.name.split(".")[0],
-        path=path,
-        units=units,
-        scale=scale,
-        parts=parts,
-        mesh_hash=hash_mesh_files(path),
-        diameter=raw_diameter * scale,
-        notes=tuple(notes),
-    )
+    parts = tuple(MeshPart(p.vertices * scale, p.faces, p.colors, p.uv, p.texture) for p in raw_parts)
+    return ObjectModel(name=name, path=path, units=units, scale=scale, parts=parts,
+                       mesh_hash=mesh_hash, diameter=raw_diameter * scale, notes=tuple(notes))
 
 
 def _choose_scale(path: Path, raw_diameter: float, units: str):

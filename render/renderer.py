@@ -16,6 +16,7 @@ import numpy as np
 
 from kpgen.errors import SetupError
 from kpgen.geometry import CV_TO_GL, transform
+from kpgen.render.shading import shade
 
 GL_PLATFORMS = ("egl", "osmesa")
 GL_PACKAGES = {
@@ -39,13 +40,13 @@ class Light:
     """A light in the camera frame (OpenCV axes).
 
     kind "directional" shines along ``vector`` (a direction); "point" sits at ``vector``
-    (metres). colour RGB in [0,1]; intensity in pyrender's units (W/m^2 or candela-like).
+    (metres). colour RGB in [0,1]; intensity 1 lights a surface facing it to its full albedo.
     """
 
     kind: str
     vector: tuple
     color: tuple = (1.0, 1.0, 1.0)
-    intensity: float = 3.0
+    intensity: float = 0.7
 
 
 def _import_pyrender(gl: str):
@@ -85,7 +86,6 @@ class Renderer:
         self._slots = {}
         self._textures = {}  # id(part) -> pyrender.Texture, shared by that part's slots
         self._camera_node = None
-        self._light_nodes = []
 
     def __enter__(self):
         return self
@@ -113,28 +113,35 @@ class Renderer:
         """Render ``instances``, a list of ``(ObjectModel, pose)`` with 4x4 object-to-camera poses.
 
         Unlit (default) shows textures and vertex colours exactly as they are; lit shades
-        them with ``lights`` (a list of `Light`) plus ``ambient`` white light. ``background``
-        is an RGB uint8 triple.
+        them with ``lights`` (a list of `Light`) plus ``ambient`` white light (diffuse, see
+        `kpgen.render.shading`). ``background`` is an RGB uint8 triple.
         """
-        pyrender = self._pyrender
+        nodes = self._prepare(instances, K, width, height)
+        self._scene.bg_color = np.append(np.asarray(background, dtype=float) / 255.0, 1.0)
+        flags = self._pyrender.RenderFlags.SKIP_CULL_FACES | self._pyrender.RenderFlags.FLAT
+        rgb, _ = self._offscreen.render(self._scene, flags=flags)
+        instance, depth = self._segmentation_pass(nodes)
+        rgb = np.ascontiguousarray(rgb[..., :3])
+        if lit:
+            rgb = shade(rgb, depth, K, lights, ambient)
+        return RenderResult(rgb, depth, instance)
+
+    def render_masks(self, instances, K: np.ndarray, width: int, height: int):
+        """Only the exact pass: ``(instance (H,W) uint8, depth (H,W) float32 m)`` as in `render`."""
+        return self._segmentation_pass(self._prepare(instances, K, width, height))
+
+    def _prepare(self, instances, K, width, height) -> list:
         self._ensure_context(width, height)
         nodes = self._place_instances(instances)
         self._place_camera(instances, K, width, height)
-        self._place_lights(lights if lit else ())
-        self._scene.ambient_light = np.full(3, ambient if lit else 0.0)
-        self._scene.bg_color = np.append(np.asarray(background, dtype=float) / 255.0, 1.0)
+        return nodes
 
-        flags = pyrender.RenderFlags.SKIP_CULL_FACES
-        if not lit:
-            flags |= pyrender.RenderFlags.FLAT
-        rgb, _ = self._offscreen.render(self._scene, flags=flags)
-
+    def _segmentation_pass(self, nodes):
+        """Instance ids and depth, exact at pixel centres (no multisampling)."""
+        flags = self._pyrender.RenderFlags.SEG | self._pyrender.RenderFlags.SKIP_CULL_FACES
         seg_map = {node: (index, 0, 0) for index, node in enumerate(nodes, start=1)}
-        seg, depth = self._offscreen.render(
-            self._scene, flags=pyrender.RenderFlags.SEG | pyrender.RenderFlags.SKIP_CULL_FACES,
-            seg_node_map=seg_map)
-        return RenderResult(np.ascontiguousarray(rgb[..., :3]), depth.astype(np.float32),
-                            np.ascontiguousarray(seg[..., 0]))
+        seg, depth = self._offscreen.render(self._scene, flags=flags, seg_node_map=seg_map)
+        return np.ascontiguousarray(seg[..., 0]), depth.astype(np.float32)
 
     # -- scene management -------------------------------------------------------------
 
@@ -213,23 +220,19 @@ class Renderer:
             self._scene.remove_node(self._camera_node)
         self._camera_node = self._scene.add(camera, pose=np.eye(4))
 
-    def _place_lights(self, lights):
-        pyrender = self._pyrender
-        for node in self._light_nodes:
-            self._scene.remove_node(node)
-        self._light_nodes = []
-        for light in lights:
-            pose = np.eye(4)
-            vector = np.asarray(light.vector, dtype=float)
-            if light.kind == "directional":
-                pose[:3, :3] = _rotation_with_z(-(CV_TO_GL[:3, :3] @ vector))
-                node = pyrender.DirectionalLight(color=light.color, intensity=light.intensity)
-            elif light.kind == "point":
-                pose[:3, 3] = CV_TO_GL[:3, :3] @ vector
-                node = pyrender.PointLight(color=light.color, intensity=light.intensity)
-            else:
-                raise ValueError(f"unknown light kind {light.kind!r}")
-            self._light_nodes.append(self._scene.add(node, pose=pose))
+
+_shared = {}
+
+
+def shared_renderer(gl: str = "egl") -> "Renderer":
+    """The process's renderer for ``gl``, made on first use and kept until the process ends.
+
+    Several EGL contexts in one process fight over the display (deleting one can end the
+    others), so library code that is not handed a renderer takes this one.
+    """
+    if gl not in _shared:
+        _shared[gl] = Renderer(gl, max_models=64)
+    return _shared[gl]
 
 
 def _depth_range(instances):
@@ -241,15 +244,6 @@ def _depth_range(instances):
         z = transform(np.asarray(pose, dtype=float), model.center[None])[0, 2]
         near, far = min(near, z - model.radius), max(far, z + model.radius)
     return max(0.5 * near, 1e-3), max(2.0 * far, 0.1)
-
-
-def _rotation_with_z(z: np.ndarray) -> np.ndarray:
-    """A rotation matrix whose third column is the unit vector along ``z``."""
-    z = z / np.linalg.norm(z)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ from kpgen.lift import SurfaceCaster
 from kpgen.mesh import load_model
 from kpgen.select import SelectSettings, View, holdout_report, lift_detections, select_keypoints
 from kpgen.timing import StageTimer
-from kpgen.render.renderer import Renderer
+from kpgen.render.renderer import shared_renderer
 from kpgen.render.viewpoints import fibonacci_sphere, fill_distance, view_poses
 
 
@@ -170,18 +170,11 @@ class Outcome:
     error: str | None = None
 
 
-_worker_renderer = None
-
-
 def run_and_write(path, settings: JobSettings, name, out_dir, vis: bool, gl: str = "egl",
                   renderer=None) -> Outcome:
     """Run one mesh and write its files; a user error becomes the outcome's ``error``."""
-    global _worker_renderer
     try:
-        if renderer is None:
-            if _worker_renderer is None:
-                _worker_renderer = Renderer(gl)
-            renderer = _worker_renderer
+        renderer = renderer or shared_renderer(gl)
         result = run_job(path, settings, renderer, name=name)
         renderer.forget(result.model)
         files = write_result(result, out_dir, vis)
@@ -202,9 +195,9 @@ def run_batch(jobs, settings: JobSettings, out_dir, vis: bool, workers: int, gl:
     With ``workers`` > 1 the meshes run in that many processes, each with its own GL context.
     """
     if workers <= 1 or len(jobs) == 1:
-        with Renderer(gl) as renderer:
-            for path, name in jobs:
-                yield run_and_write(path, settings, name, out_dir, vis, renderer=renderer)
+        renderer = shared_renderer(gl)
+        for path, name in jobs:
+            yield run_and_write(path, settings, name, out_dir, vis, renderer=renderer)
         return
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:

@@ -26,7 +26,6 @@ def asset(path: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def renderer():
-    from kpgen.render.renderer import Renderer
+    from kpgen.render.renderer import shared_renderer
 
-    with Renderer() as r:
-        yield r
+    return shared_renderer()

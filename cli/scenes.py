@@ -1,0 +1,89 @@
+"""`kpgen scenes generate` and `kpgen fill-depth`."""
+
+import sys
+import tomllib
+from pathlib import Path
+
+import click
+
+from kpgen.errors import InputError
+
+
+def _read_config(path) -> dict:
+    if path is None:
+        return {}
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise InputError(f"cannot read scene config ({error})", path) from None
+    return doc.get("scenes", doc)
+
+
+@click.group("scenes")
+def scenes():
+    """Synthetic RGB-D training scenes."""
+
+
+@scenes.command("generate")
+@click.option("--objects", "library", required=True, type=click.Path(path_type=Path),
+              help="Object library: a .toml/.json file or a folder of meshes.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset folder.")
+@click.option("--num-scenes", required=True, type=click.IntRange(min=1))
+@click.option("--shard-size", default=500, show_default=True, type=click.IntRange(min=1))
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1))
+@click.option("--shard-index", default=0, show_default=True, type=click.IntRange(min=0),
+              help="This machine's share: shards k with k % num-shards == shard-index.")
+@click.option("--num-shards", default=1, show_default=True, type=click.IntRange(min=1))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--config", type=click.Path(path_type=Path), help="Scene settings (TOML).")
+@click.option("--gl", default="egl", show_default=True, type=click.Choice(["egl", "osmesa"]))
+def generate_command(library, out, num_scenes, shard_size, workers, shard_index, num_shards, seed, config, gl):
+    """Render random scenes with exact ground truth into HDF5 shards (resumable)."""
+    from tqdm import tqdm
+
+    from kpgen.datasets.generate import Job, generate
+    from kpgen.datasets.synth import settings_from_dict
+    from kpgen.keypoint_io import prepare_output_dir
+
+    settings = settings_from_dict(_read_config(config), config or "defaults")
+    prepare_output_dir(out)
+    job = Job(library=library, out=out, num_scenes=num_scenes, settings=settings, seed=seed,
+              shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, workers=workers, gl=gl)
+    with tqdm(unit="scene", file=sys.stderr, desc="scenes") as bar:
+        summary = generate(job, progress=bar.update)
+    click.echo(f"{out}: {summary['scenes_made']} scenes in {summary['shards_made']} new shards "
+               f"({summary['shards_already_done']} were already complete)")
+
+
+@click.command("fill-depth")
+@click.argument("depth_in", type=click.Path(path_type=Path))
+@click.argument("depth_out", type=click.Path(path_type=Path))
+@click.option("--depth-scale", default=1.0, show_default=True, type=float,
+              help="Millimetres per PNG unit (BOP's depth_scale).")
+@click.option("--method", default="multiscale", show_default=True, type=click.Choice(["multiscale", "fast"]))
+@click.option("--blur", default="bilateral", show_default=True, type=click.Choice(["bilateral", "gaussian"]))
+@click.option("--max-depth", default=3.0, show_default=True, type=float, help="Metres; farther readings are kept as they are.")
+@click.option("--extrapolate", is_flag=True, help="Extend the top rows upwards, as IP-Basic can.")
+def fill_depth_command(depth_in, depth_out, depth_scale, method, blur, max_depth, extrapolate):
+    """Fill the holes of a uint16 depth PNG with IP-Basic; writes a uint16 PNG of the same scale."""
+    import cv2
+    import numpy as np
+
+    from kpgen.datasets.holefill import fill_depth
+
+    raw = cv2.imread(str(depth_in), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise InputError("cannot read image", depth_in)
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise InputError(f"expected a single-channel uint16 depth PNG, got {raw.dtype} with shape {raw.shape}", depth_in)
+    depth_m = raw.astype(np.float32) * depth_scale / 1000.0
+    far = int(np.count_nonzero(depth_m > max_depth))
+    filled = fill_depth(depth_m, method=method, max_depth=max_depth, extrapolate=extrapolate, blur=blur)
+    out = np.clip(np.rint(filled * 1000.0 / depth_scale), 0, 65535).astype(np.uint16)
+    tmp = depth_out.with_name(depth_out.name + ".tmp.png")
+    if not cv2.imwrite(str(tmp), out):
+        raise InputError("cannot write image", depth_out)
+    tmp.replace(depth_out)
+    holes_before, holes_after = int((raw == 0).sum()), int((out == 0).sum())
+    click.echo(f"{depth_out}: {holes_before - holes_after} of {holes_before} holes filled ({method}, {blur})"
+               + (f"; {far} readings beyond {max_depth} m kept unfilled as they were" if far else ""))

@@ -1,0 +1,89 @@
+"""`kpgen shards ...`: inspect, check, picture and convert datasets of HDF5 shards."""
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from kpgen.errors import InputError
+
+
+@click.group("shards")
+def shards():
+    """Tools for datasets of HDF5 shards (info, verify, show, export-bop, from-bop)."""
+
+
+@shards.command("info")
+@click.argument("dataset", type=click.Path(path_type=Path))
+def info_command(dataset):
+    """Samples, objects, instances per object, visibility histogram and bytes, as JSON."""
+    from kpgen.datasets.inspect import info
+
+    click.echo(json.dumps(info(dataset), indent=2))
+
+
+@shards.command("verify")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--spot-checks", default=3, show_default=True, type=click.IntRange(min=0),
+              help="Samples whose ground truth is re-rendered and compared.")
+def verify_command(dataset, spot_checks):
+    """Check the manifest, every shard's checksum and format, and spot-check the ground truth."""
+    from kpgen.datasets.inspect import verify
+
+    problems = verify(dataset, spot_checks)
+    for problem in problems:
+        click.echo(f"kpgen: error: {problem}", err=True)
+    if problems:
+        sys.exit(2)
+    click.echo(f"{dataset}: ok")
+
+
+@shards.command("show")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--index", default=0, show_default=True, type=click.IntRange(min=0))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG to write.")
+def show_command(dataset, index, out):
+    """Picture of one sample: RGB with keypoints and 3D boxes, depth, filled depth, masks."""
+    import cv2
+
+    from kpgen.datasets.inspect import show
+
+    panel = show(dataset, index)
+    if not cv2.imwrite(str(out), panel[..., ::-1]):
+        raise InputError("cannot write image", out)
+    click.echo(str(out))
+
+
+@shards.command("export-bop")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.argument("bop_dir", type=click.Path(path_type=Path))
+@click.option("--split", default="test", show_default=True)
+def export_bop_command(dataset, bop_dir, split):
+    """Write the dataset as BOP scene folders plus models/ (mm)."""
+    from kpgen.datasets.bop import export_bop
+
+    summary = export_bop(dataset, bop_dir, split=split)
+    click.echo(json.dumps(summary, indent=2, default=str))
+
+
+@shards.command("from-bop")
+@click.argument("bop_dir", type=click.Path(path_type=Path))
+@click.option("--split", required=True, help="BOP split folder, e.g. test, train_pbr, train_real.")
+@click.option("--scenes", default="", help="Comma-separated scene ids (default: all).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset folder to write.")
+@click.option("--shard-size", default=500, show_default=True, type=click.IntRange(min=1))
+def from_bop_command(bop_dir, split, scenes, out, shard_size):
+    """Convert real BOP data (LM, LM-O, YCB-V, T-LESS layouts) into shards, with filled depth."""
+    from kpgen.datasets.bop import from_bop
+    from kpgen.keypoint_io import prepare_output_dir
+
+    try:
+        scene_ids = [int(s) for s in scenes.split(",") if s.strip()] or None
+    except ValueError:
+        raise InputError(f"--scenes must be comma-separated integers, got {scenes!r}") from None
+    prepare_output_dir(out)
+    summary = from_bop(bop_dir, split, out, scenes=scene_ids, shard_size=shard_size)
+    for note in summary.get("notes", []):
+        click.echo(f"kpgen: {note}", err=True)
+    click.echo(json.dumps({k: v for k, v in summary.items() if k != "notes"}, indent=2, default=str))

@@ -1,0 +1,401 @@
+"""Random multi-object RGB-D scenes with exact ground truth.
+
+A sample is a pure function of the settings, the object library and its seed: the seed is
+split into independent streams for the scene layout, the lights, the background and the
+sensor, so the same seed always gives the same bytes, in whichever process it is made.
+
+Two placement modes:
+- "table": objects rest on a textured table plane in one of their stable orientations
+  (trimesh's quasi-static stable poses of the convex hull) with a random yaw; footprints
+  never overlap, so objects never interpenetrate. The camera looks down at the table from a
+  random azimuth, an elevation and a distance drawn from their ranges.
+- "floating": objects float in the view frustum at random orientations; bounding spheres
+  never overlap.
+``occlusion`` in [0,1] packs the objects tighter (table: a smaller disk; floating: a
+smaller window of the image), which makes them hide each other more.
+"""
+
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from kpgen.errors import InputError
+from kpgen.geometry import intrinsics, look_at, pixel_rays, project, to_homogeneous
+from kpgen.mesh import model_from_trimesh
+from kpgen.datasets.holefill import fill_depth
+from kpgen.datasets.sensor import SensorModel, apply_sensor
+from kpgen.datasets.shards import Sample, depth_to_mm
+from kpgen.datasets.textures import procedural_image
+from kpgen.render.renderer import Light
+
+# fx, fy, cx, cy, width, height
+INTRINSICS = {
+    "ycb": (1066.778, 1067.487, 312.9869, 241.3109, 640, 480),
+    "linemod": (572.4114, 573.57043, 325.2611, 242.04899, 640, 480),
+}
+PLACEMENTS = ("table", "floating")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+TABLE_SIZE_M = 2.4
+
+
+@dataclass(frozen=True)
+class SceneSettings:
+    """Everything that shapes a scene; ranges are (low, high) and drawn uniformly.
+
+    Lengths in metres, angles in degrees. ``intrinsics`` is "ycb" (YCB-Video's Kinect, the
+    default), "linemod", or [fx, fy, cx, cy, width, height]. ``sensor`` names a
+    `SensorModel` preset ("structured_light", "time_of_flight", "perfect"). ``backgrounds``
+    is a folder of images; procedural backgrounds when empty.
+    """
+
+    placement: str = "table"
+    objects_per_scene: tuple = (3, 6)
+    repeats: bool = True
+    occlusion: float = 0.3
+    distractors: tuple = (0, 3)
+    camera_distance: tuple = (0.6, 1.2)
+    elevation_deg: tuple = (25.0, 80.0)
+    intrinsics: object = "ycb"
+    lights: tuple = (1, 3)
+    light_intensity: tuple = (0.3, 0.8)
+    ambient: tuple = (0.25, 0.5)
+    backgrounds: str = ""
+    sensor: str = "structured_light"
+    holefill: str = "multiscale"
+    max_depth_m: float = 3.0
+
+    def camera(self):
+        """(K (3,3), width, height)."""
+        values = INTRINSICS.get(self.intrinsics) if isinstance(self.intrinsics, str) else self.intrinsics
+        if values is None or len(values) != 6:
+            raise InputError(f"intrinsics must be one of {', '.join(INTRINSICS)} or [fx, fy, cx, cy, width, height]")
+        fx, fy, cx, cy, width, height = values
+        return intrinsics(fx, fy, cx, cy), int(width), int(height)
+
+    @property
+    def max_instances(self) -> int:
+        return int(self.objects_per_scene[1])
+
+
+def settings_from_dict(values: dict, source="config") -> SceneSettings:
+    """`SceneSettings` from a config table; unknown keys and bad values name the source."""
+    known = {f.name for f in fields(SceneSettings)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise InputError(f"unknown scene settings {', '.join(unknown)}; known: {', '.join(sorted(known))}", source)
+    converted = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    settings = SceneSettings(**converted)
+    validate(settings, source)
+    return settings
+
+
+def validate(settings: SceneSettings, source="config"):
+    if settings.placement not in PLACEMENTS:
+        raise InputError(f"placement {settings.placement!r} is not one of {', '.join(PLACEMENTS)}", source)
+    low, high = settings.objects_per_scene
+    if not 1 <= low <= high <= 254:
+        raise InputError("objects_per_scene must be 1 <= low <= high <= 254", source)
+    if not 0.0 <= settings.occlusion <= 1.0:
+        raise InputError("occlusion must lie in [0, 1]", source)
+    if not 0 < settings.camera_distance[0] <= settings.camera_distance[1]:
+        raise InputError("camera_distance must be 0 < low <= high (m)", source)
+    settings.camera()
+    _sensor_model(settings.sensor, source)
+
+
+def settings_dict(settings: SceneSettings) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(settings).items()}
+
+
+def _sensor_model(name: str, source="config") -> SensorModel:
+    presets = {"structured_light": SensorModel.structured_light, "time_of_flight": SensorModel.time_of_flight,
+               "perfect": SensorModel.perfect}
+    if name not in presets:
+        raise InputError(f"sensor {name!r} is not one of {', '.join(presets)}", source)
+    return presets[name]()
+
+
+# -- what is shared by all samples of a dataset -------------------------------------------
+
+
+@dataclass
+class SceneAssets:
+    """Models and everything derived from them once per process: stable poses, distractors,
+    table tops and background images (the user's, or a pool of procedural ones).
+    ``objects`` maps object id to `ObjectModel`."""
+
+    objects: dict
+    distractors: list
+    tables: list
+    backgrounds: list
+    stable: dict = field(default_factory=dict)
+
+    def stable_poses(self, model):
+        """(transforms (P,4,4), probabilities (P,)) that rest ``model`` on z = 0."""
+        if id(model) not in self.stable:
+            mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)
+            hull = mesh.convex_hull
+            transforms, probabilities = trimesh.poses.compute_stable_poses(hull, n_samples=1)
+            self.stable[id(model)] = (transforms, probabilities / probabilities.sum())
+        return self.stable[id(model)]
+
+
+def make_assets(objects: dict, settings: SceneSettings, seed: int) -> SceneAssets:
+    """The per-dataset pools, drawn from ``seed`` (so every process builds the same ones)."""
+    rng = np.random.default_rng([seed, 1])
+    distractors = [_distractor(rng, i) for i in range(8)]
+    tables = [_table(rng, i) for i in range(4)]
+    backgrounds = _background_images(settings.backgrounds)
+    if not backgrounds:
+        _, width, height = settings.camera()
+        backgrounds = [procedural_image(rng, height * 5 // 4, width * 5 // 4) for _ in range(12)]
+    assets = SceneAssets(objects, distractors, tables, backgrounds)
+    if settings.placement == "table":
+        for model in [*objects.values(), *distractors]:
+            assets.stable_poses(model)
+    return assets
+
+
+def _distractor(rng, index: int):
+    """A primitive 3-15 cm across with colours from a procedural image mapped by position."""
+    size = rng.uniform(0.03, 0.15)
+    kind = index % 4
+    if kind == 0:
+        mesh = trimesh.creation.box(extents=rng.uniform(0.3, 1.0, 3) * size)
+    elif kind == 1:
+        mesh = trimesh.creation.cylinder(radius=size * rng.uniform(0.15, 0.5), height=size, sections=48)
+    elif kind == 2:
+        mesh = trimesh.creation.icosphere(subdivisions=3, radius=size / 2)
+    else:
+        mesh = trimesh.creation.capsule(height=size * 0.6, radius=size * rng.uniform(0.15, 0.35))
+    mesh = mesh.subdivide_to_size(size / 24, max_iter=6)
+    image = procedural_image(rng, 256, 256)
+    v = mesh.vertices - mesh.vertices.min(axis=0)
+    uv = (v[:, :2] + v[:, 2:3] * 0.5) / max(float(np.ptp(v)), 1e-9)
+    pixels = np.clip((uv * 255).astype(int), 0, 255)
+    colors = np.column_stack([image[pixels[:, 1], pixels[:, 0]], np.full(len(v), 255)])
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=colors.astype(np.uint8))
+    return model_from_trimesh(mesh, f"distractor-{index}")
+
+
+def _table(rng, index: int):
+    """A square textured plane at z = 0, ``TABLE_SIZE_M`` across, facing +z."""
+    h = TABLE_SIZE_M / 2
+    vertices = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], dtype=float)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
+    kind = ("stripes", "tiles", "noise", "blobs")[index % 4]
+    image = procedural_image(rng, 1024, 1024, kind)
+    from PIL import Image
+
+    visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(image))
+    return model_from_trimesh(trimesh.Trimesh(vertices, faces, visual=visual, process=False), f"table-{index}")
+
+
+def _background_images(folder: str) -> list:
+    if not folder:
+        return []
+    path = Path(folder)
+    if not path.is_dir():
+        raise InputError("background folder not found", path)
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p in files]
+    images = [cv2.cvtColor(im, cv2.COLOR_BGR2RGB) for im in images if im is not None]
+    if not images:
+        raise InputError("no readable images (.png, .jpg, .bmp) in background folder", path)
+    return images
+
+
+# -- one scene ---------------------------------------------------------------------------
+
+
+@dataclass
+class Scene:
+    """A sampled layout in the camera frame: object instances (id, model, 4x4 pose),
+    other visible things (distractors, table) as (model, pose), and the camera."""
+
+    objects: list
+    others: list
+    K: np.ndarray
+    width: int
+    height: int
+
+
+def sample_scene(assets: SceneAssets, settings: SceneSettings, rng) -> Scene:
+    """Draw a scene layout."""
+    K, width, height = settings.camera()
+    ids = sorted(assets.objects)
+    count = int(rng.integers(settings.objects_per_scene[0], settings.objects_per_scene[1] + 1))
+    if not settings.repeats:
+        count = min(count, len(ids))
+    chosen = [int(i) for i in rng.choice(ids, size=count, replace=settings.repeats)]
+    distractors = [assets.distractors[int(i)] for i in
+                   rng.integers(0, len(assets.distractors), int(rng.integers(settings.distractors[0],
+                                                                             settings.distractors[1] + 1)))]
+    models = [assets.objects[i] for i in chosen] + distractors
+    if settings.placement == "table":
+        poses, table = _table_layout(assets, models, settings, rng)
+        others = [(m, p) for m, p in zip(distractors, poses[count:])] + [table]
+    else:
+        poses = _floating_layout(models, settings, K, width, height, rng)
+        others = [(m, p) for m, p in zip(distractors, poses[count:])]
+    objects = [(i, assets.objects[i], p) for i, p in zip(chosen, poses[:count]) if p is not None]
+    others = [(m, p) for m, p in others if p is not None]
+    return Scene(objects, others, K, width, height)
+
+
+def _table_layout(assets, models, settings, rng):
+    """Poses (camera frame) resting ``models`` on the table without overlap, and the table."""
+    placed = []  # (model, world pose, footprint centre xy, footprint radius)
+    for model in models:
+        transforms, probabilities = assets.stable_poses(model)
+        rest = transforms[int(rng.choice(len(transforms), p=probabilities))]
+        yaw = to_homogeneous(Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)).as_matrix(), np.zeros(3))
+        world = yaw @ rest
+        points = model.vertices @ world[:3, :3].T + world[:3, 3]
+        centre = (points[:, :2].max(axis=0) + points[:, :2].min(axis=0)) / 2
+        radius = float(np.linalg.norm(points[:, :2] - centre, axis=1).max())
+        placed.append([model, world, centre, radius])
+    radii = np.array([p[3] for p in placed])
+    disk = max(radii.max(), np.sqrt((radii ** 2).sum()) * (2.2 - 1.8 * settings.occlusion))
+    positions = []
+    for model, world, centre, radius in placed:
+        spot = None
+        for _ in range(200):
+            candidate = rng.uniform(-1, 1, 2) * disk
+            if np.linalg.norm(candidate) > disk:
+                continue
+            if all(np.linalg.norm(candidate - q) >= radius + r + 1e-3 for q, r in positions):
+                spot = candidate
+                break
+        if spot is None:
+            positions.append((np.full(2, np.inf), 0.0))
+            continue
+        world[:2, 3] += spot - centre
+        positions.append((spot, radius))
+    elevation = np.radians(rng.uniform(*settings.elevation_deg))
+    azimuth = rng.uniform(0, 2 * np.pi)
+    distance = rng.uniform(*settings.camera_distance)
+    target = np.array([*rng.uniform(-0.3, 0.3, 2) * disk, 0.02])
+    eye = target + distance * np.array([np.cos(elevation) * np.cos(azimuth),
+                                        np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    camera = look_at(eye, target, up=(0, 0, 1))
+    poses = [camera @ p[1] if np.isfinite(pos[0]).all() else None for p, pos in zip(placed, positions)]
+    table = assets.tables[int(rng.integers(len(assets.tables)))]
+    return poses, (table, camera)
+
+
+def _floating_layout(models, settings, K, width, height, rng):
+    """Poses in the view frustum at random orientations whose bounding spheres do not meet."""
+    window = 1.0 - 0.6 * settings.occlusion
+    spheres, poses = [], []
+    for model in models:
+        pose = None
+        for _ in range(200):
+            z = rng.uniform(*settings.camera_distance)
+            uv = np.array([width, height]) * (0.5 + (rng.random(2) - 0.5) * window)
+            centre = pixel_rays(K, uv[None])[0] * z
+            if all(np.linalg.norm(centre - c) >= model.radius + r for c, r in spheres):
+                R = Rotation.random(random_state=rng).as_matrix()
+                pose = to_homogeneous(R, centre - R @ model.center)
+                spheres.append((centre, model.radius))
+                break
+        poses.append(pose)
+    return poses
+
+
+def sample_lights(settings: SceneSettings, rng) -> list:
+    """Directional lights from above the camera's hemisphere and point lights near it."""
+    lights = []
+    for _ in range(int(rng.integers(settings.lights[0], settings.lights[1] + 1))):
+        color = tuple(np.clip(1.0 + rng.normal(0, 0.08, 3), 0.7, 1.0))
+        intensity = float(rng.uniform(*settings.light_intensity))
+        if rng.random() < 0.6:
+            direction = np.array([rng.uniform(-1, 1), rng.uniform(0.2, 1.0), rng.uniform(0.3, 1.0)])
+            lights.append(Light("directional", tuple(direction / np.linalg.norm(direction)), color, intensity))
+        else:
+            position = rng.uniform([-1.0, -1.0, -0.2], [1.0, 0.2, 0.5])
+            lights.append(Light("point", tuple(position), color, intensity))
+    return lights
+
+
+def background(assets: SceneAssets, width: int, height: int, rng) -> np.ndarray:
+    """(H,W,3) uint8: a random crop of a random background (user or procedural), maybe mirrored."""
+    image = assets.backgrounds[int(rng.integers(len(assets.backgrounds)))]
+    scale = max(width / image.shape[1], height / image.shape[0]) * rng.uniform(1.0, 1.5)
+    image = cv2.resize(image, (max(width, round(image.shape[1] * scale)), max(height, round(image.shape[0] * scale))))
+    top = int(rng.integers(0, image.shape[0] - height + 1))
+    left = int(rng.integers(0, image.shape[1] - width + 1))
+    crop = image[top:top + height, left:left + width]
+    return crop[:, ::-1] if rng.random() < 0.5 else crop
+
+
+def visible_box(mask: np.ndarray) -> list:
+    """[x, y, w, h] of a (H,W) bool mask; [-1, -1, -1, -1] when empty (as BOP)."""
+    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    if len(rows) == 0:
+        return [-1, -1, -1, -1]
+    return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
+
+
+def alone_pixel_count(renderer, model, pose, K, width: int, height: int) -> int:
+    """Pixels of the image the instance covers when rendered alone.
+
+    Only the image window around its projected bounding box is rendered (an integer shift
+    of the principal point keeps the pixel grid), which is exact and much cheaper.
+    """
+    uv, z = project(K, pose, model.corners)
+    if np.any(z <= 0):
+        left, top, right, bottom = 0, 0, width, height
+    else:
+        left, top = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, 0, [width, height])
+        right, bottom = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, 0, [width, height])
+    if right <= left or bottom <= top:
+        return 0
+    window = K.copy()
+    window[0, 2] -= left
+    window[1, 2] -= top
+    ids, _ = renderer.render_masks([(model, pose)], window, int(right - left), int(bottom - top))
+    return int(np.count_nonzero(ids))
+
+
+def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: int, timer=None) -> Sample:
+    """The sample of ``seed``: scene, lit render, exact ground truth, sensor and filled depth."""
+    from kpgen.timing import StageTimer
+
+    timer = timer or StageTimer()
+    scene_rng, light_rng, background_rng, sensor_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
+    with timer("sampling"):
+        scene = sample_scene(assets, settings, scene_rng)
+        lights = sample_lights(settings, light_rng)
+        ambient = float(light_rng.uniform(*settings.ambient))
+        backdrop = background(assets, scene.width, scene.height, background_rng)
+    with timer("rendering"):
+        instances = [(m, p) for _, m, p in scene.objects] + scene.others
+        result = renderer.render(instances, scene.K, scene.width, scene.height, lit=True, lights=lights,
+                                 ambient=ambient)
+        alone = [alone_pixel_count(renderer, m, p, scene.K, scene.width, scene.height)
+                 for _, m, p in scene.objects]
+    with timer("sensor"):
+        empty = result.depth == 0
+        rgb = np.where(empty[..., None], backdrop, result.rgb)
+        count = len(scene.objects)
+        instance = np.where(result.instance <= count, result.instance, 0).astype(np.uint8)
+        depth = apply_sensor(result.depth, _sensor_model(settings.sensor), sensor_rng, scene.K)
+    with timer("hole_filling"):
+        filled = fill_depth(depth, method=settings.holefill, max_depth=settings.max_depth_m)
+    masks = [instance == i for i in range(1, count + 1)]
+    return Sample(
+        rgb=rgb, depth=depth_to_mm(depth), depth_filled=depth_to_mm(filled), instance=instance,
+        K=scene.K.astype(np.float32),
+        obj_id=np.array([i for i, _, _ in scene.objects], dtype=np.int16),
+        pose=np.array([p[:3] for _, _, p in scene.objects], dtype=np.float32).reshape(-1, 3, 4),
+        visib_fract=np.array([m.sum() / a if a else 0.0 for m, a in zip(masks, alone)], dtype=np.float32),
+        bbox_visib=np.array([visible_box(m) for m in masks], dtype=np.int32).reshape(-1, 4),
+        seed=seed,
+    )
