@@ -38,6 +38,7 @@ from kpgen.mesh import hash_mesh_files, load_model
 from kpgen.datasets.holefill import fill_depth
 from kpgen.datasets.library import LibraryObject, library_entries
 from kpgen.render.renderer import shared_renderer
+from kpgen.render.silhouette import silhouette
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, MANIFEST, Dataset, Sample, depth_to_mm, mm_to_depth, read_manifest,
     shard_name, write_manifest, write_shard,
@@ -433,8 +434,8 @@ def _frame_sample(frame: _Frame, models: dict, renderer, tolerance_mm: float):
                 raise InputError(f"mask is {mask.shape[1]}x{mask.shape[0]}, image {width}x{height}", path)
             instance[(mask > 0) & (instance == 0)] = k
     elif kept:
-        instance, rendered = _render_masks(renderer, [(models[g[1]], p) for g, p in zip(kept, pose4)],
-                                           K, width, height)
+        instance, rendered = renderer.render_masks([(models[g[1]], p) for g, p in zip(kept, pose4)],
+                                                   K, width, height)
         instance = instance.copy()
         rendered_mm = rendered.astype(np.float64) * 1000.0
         visible = (depth == 0) | (rendered_mm - depth <= tolerance_mm)
@@ -474,15 +475,6 @@ def bop_bbox(mask: np.ndarray) -> list:
     return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
-def _render_masks(renderer, instances, K, width: int, height: int):
-    """(instance (H,W) uint8, depth (H,W) float32 m) from the renderer's exact pass only
-    (`Renderer.render_masks` where it has one, else `Renderer.render`)."""
-    if hasattr(renderer, "render_masks"):
-        return renderer.render_masks(instances, K, width, height)
-    result = renderer.render(instances, K, width, height)
-    return result.instance, result.depth
-
-
 def shard_box(bop_box) -> list:
     """A BOP box (w = x_max - x_min) as shards hold it: w and h count pixels
     (x_max - x_min + 1, as `kpgen.datasets.synth` writes them); [-1, -1, -1, -1] stays."""
@@ -491,26 +483,12 @@ def shard_box(bop_box) -> list:
 
 
 def _silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, height: int):
-    """(in-image mask (H,W) bool, px_count_all, bbox_obj) of ``model`` rendered alone.
-
-    As the BOP toolkit, px_count_all and bbox_obj include the part outside the image: when
-    the silhouette touches the border (or misses the image), it is rendered again on a canvas
-    three times as wide and high, centred on the image.
-    """
-    mask = _render_masks(renderer, [(model, pose)], np.asarray(K, dtype=np.float64), width, height)[0] == 1
-    touches = mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any()
-    in_front = float(pose[2, 3]) + model.radius > 0
-    if not (touches or (not mask.any() and in_front)):
-        return mask, int(mask.sum()), bop_bbox(mask)
-    large_K = np.array(K, dtype=np.float64)
-    large_K[0, 2] += width
-    large_K[1, 2] += height
-    large = _render_masks(renderer, [(model, pose)], large_K, 3 * width, 3 * height)[0] == 1
-    box = bop_bbox(large)
-    if box[0] >= 0:
-        box[0] -= width
-        box[1] -= height
-    return mask, int(large.sum()), box
+    """(in-image mask (H,W) bool, px_count_all, bbox_obj) of ``model`` rendered alone; as the
+    BOP toolkit, px_count_all and bbox_obj include the part outside the image."""
+    shape = silhouette(renderer, model, pose, np.asarray(K, dtype=np.float64), width, height)
+    box = shape.box()
+    bbox_obj = [-1, -1, -1, -1] if box is None else [box[0], box[1], box[2] - box[0], box[3] - box[1]]
+    return shape.in_image(width, height), shape.count, bbox_obj
 
 
 # =========================================================================== export

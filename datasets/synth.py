@@ -24,13 +24,14 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from kpgen.errors import InputError
-from kpgen.geometry import intrinsics, look_at, pixel_rays, project, to_homogeneous
+from kpgen.geometry import intrinsics, look_at, pixel_rays, to_homogeneous
 from kpgen.mesh import model_from_trimesh
 from kpgen.datasets.holefill import fill_depth
 from kpgen.datasets.sensor import SensorModel, apply_sensor
 from kpgen.datasets.shards import Sample, depth_to_mm
 from kpgen.datasets.textures import procedural_image
 from kpgen.render.renderer import Light
+from kpgen.render.silhouette import silhouette
 
 # fx, fy, cx, cy, width, height
 INTRINSICS = {
@@ -342,27 +343,6 @@ def visible_box(mask: np.ndarray) -> list:
     return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
 
 
-def alone_pixel_count(renderer, model, pose, K, width: int, height: int) -> int:
-    """Pixels of the image the instance covers when rendered alone.
-
-    Only the image window around its projected bounding box is rendered (an integer shift
-    of the principal point keeps the pixel grid), which is exact and much cheaper.
-    """
-    uv, z = project(K, pose, model.corners)
-    if np.any(z <= 0):
-        left, top, right, bottom = 0, 0, width, height
-    else:
-        left, top = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, 0, [width, height])
-        right, bottom = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, 0, [width, height])
-    if right <= left or bottom <= top:
-        return 0
-    window = K.copy()
-    window[0, 2] -= left
-    window[1, 2] -= top
-    ids, _ = renderer.render_masks([(model, pose)], window, int(right - left), int(bottom - top))
-    return int(np.count_nonzero(ids))
-
-
 def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: int, timer=None) -> Sample:
     """The sample of ``seed``: scene, lit render, exact ground truth, sensor and filled depth."""
     from kpgen.timing import StageTimer
@@ -379,7 +359,7 @@ def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: 
         instances = [(m, p) for _, m, p in scene.objects] + scene.others
         result = renderer.render(instances, scene.K, scene.width, scene.height, lit=True, lights=lights,
                                  ambient=ambient)
-        alone = [alone_pixel_count(renderer, m, p, scene.K, scene.width, scene.height)
+        alone = [silhouette(renderer, m, p, scene.K, scene.width, scene.height).count
                  for _, m, p in scene.objects]
     with timer("sensor"):
         empty = result.depth == 0
@@ -389,6 +369,8 @@ def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: 
         depth = apply_sensor(result.depth, _sensor_model(settings.sensor), sensor_rng, scene.K)
     with timer("hole_filling"):
         filled = fill_depth(depth, method=settings.holefill, max_depth=settings.max_depth_m)
+    # visib_fract as BOP defines it: visible pixels over the whole silhouette, even the part
+    # outside the image.
     masks = [instance == i for i in range(1, count + 1)]
     return Sample(
         rgb=rgb, depth=depth_to_mm(depth), depth_filled=depth_to_mm(filled), instance=instance,

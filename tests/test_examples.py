@@ -1,15 +1,14 @@
 """The procedural example objects: geometry, UVs, texture, determinism and SIFT richness."""
 
-import os
-
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # before pyrender imports OpenGL
-
 import cv2
 import numpy as np
 import pytest
 import trimesh
 
 from kpgen import examples
+from kpgen.geometry import look_at, square_intrinsics
+from kpgen.mesh import load_model
+from kpgen.render.viewpoints import fill_distance
 
 # documented extents, metres (x, y, z)
 EXTENTS = {"can": (0.066, 0.066, 0.122), "box": (0.150, 0.050, 0.100)}
@@ -41,55 +40,16 @@ def texture_of(mesh) -> np.ndarray:
     return np.asarray(image.convert("RGB"))
 
 
-def look_at(eye, target=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """4x4 camera-to-world pose in pyrender's OpenGL convention (looks down -z, y up)."""
-    eye = np.asarray(eye, float)
-    back = eye - target
-    back /= np.linalg.norm(back)
-    up = np.array([0.0, 0.0, 1.0]) if abs(back[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    right = np.cross(up, back)
-    right /= np.linalg.norm(right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, np.cross(back, right), back], axis=1)
-    pose[:3, 3] = eye
-    return pose
-
-
-def framing_pose(vertices, direction, yfov, fill=0.92) -> np.ndarray:
-    """Camera pose looking at 0 from `direction`, as close as keeps `vertices` (N, 3) m inside
-    the central `fill` of a square view (bisection on the distance)."""
+def render(renderer, path, direction, size=VIEW_SIZE):
+    """Unlit render of the GLB at ``path`` from ``direction``, through kpgen's loader and
+    renderer, the object filling 92% of the view: RGB uint8 (size, size, 3), depth float32 m."""
+    model = load_model(path)
+    K = square_intrinsics(size, fov_deg=35.0)
     direction = np.asarray(direction, float) / np.linalg.norm(direction)
-    limit = fill * np.tan(yfov / 2)
-    radius = np.linalg.norm(vertices, axis=1).max()
-    near, far = radius * 1.01, radius / np.sin(yfov / 2) / fill
-    for _ in range(40):
-        mid = (near + far) / 2
-        pose = look_at(direction * mid)
-        cam = (vertices - pose[:3, 3]) @ pose[:3, :3]  # camera frame, looking down -z
-        inside = np.abs(cam[:, :2]).max(axis=1) / -cam[:, 2] <= limit
-        near, far = (near, mid) if inside.all() else (mid, far)
-    return look_at(direction * far)
-
-
-def render(mesh, direction, size=VIEW_SIZE):
-    """Unlit textured render from `direction`: RGB uint8 (size, size, 3), depth float32 m."""
-    import pyrender
-
-    texture = pyrender.Texture(source=texture_of(mesh), source_channels="RGB")
-    material = pyrender.MetallicRoughnessMaterial(
-        baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=1.0
-    )
-    scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=[1.0, 1.0, 1.0])
-    scene.add(pyrender.Mesh.from_trimesh(mesh, material=material))
-    yfov = np.deg2rad(35.0)
-    camera = pyrender.PerspectiveCamera(yfov=yfov, aspectRatio=1.0, znear=0.01, zfar=2.0)
-    scene.add(camera, pose=framing_pose(mesh.vertices, direction, yfov))
-    renderer = pyrender.OffscreenRenderer(size, size)
-    try:
-        colour, depth = renderer.render(scene, flags=pyrender.RenderFlags.FLAT)
-    finally:
-        renderer.delete()
-    return colour, depth
+    distance = fill_distance(model.radius, K, (size, size), 0.92)
+    pose = look_at(model.center + distance * direction, model.center)
+    result = renderer.render([(model, pose)], K, size, size)
+    return result.rgb, result.depth
 
 
 def sift_in_silhouette(colour, depth, margin=5):
@@ -162,12 +122,11 @@ def test_in_memory_meshes():
 
 
 @pytest.mark.parametrize("name", sorted(EXTENTS))
-def test_rendered_views_rich_in_sift(loaded, name):
-    mesh = loaded[name]
+def test_rendered_views_rich_in_sift(glb_dirs, renderer, name):
     for direction in VIEWS[name]:
-        colour, depth = render(mesh, direction)
+        colour, depth = render(renderer, glb_dirs["a"] / f"{name}.glb", direction)
         assert colour.shape == (VIEW_SIZE, VIEW_SIZE, 3)
         fill = (depth > 0).mean()
-        assert fill > 0.25, f"{name} {direction}: object fills only {fill:.0%}"
+        assert fill > 0.15, f"{name} {direction}: object fills only {fill:.0%}"
         n = len(sift_in_silhouette(colour, depth))
         assert n > 100, f"{name} from {direction}: only {n} SIFT keypoints"

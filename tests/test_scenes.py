@@ -78,7 +78,14 @@ def test_stored_masks_are_the_objects_rendered_at_their_stored_poses(table_datas
             visible = alone & ~others
             assert np.count_nonzero(stored & ~alone) == 0
             if alone.any():
-                assert visib == pytest.approx(stored.sum() / alone.sum(), abs=1e-6)
+                # visib_fract divides by the whole silhouette (BOP), which exceeds the part in the
+                # image only when the silhouette reaches the border.
+                in_image = stored.sum() / alone.sum()
+                cut = alone[0].any() or alone[-1].any() or alone[:, 0].any() or alone[:, -1].any()
+                if cut:
+                    assert visib <= in_image + 1e-6
+                else:
+                    assert visib == pytest.approx(in_image, abs=1e-6)
             if visib > 0.5:
                 iou = (stored & visible).sum() / (stored | visible).sum()
                 assert iou > 0.98, (index, k, iou)

@@ -1,0 +1,61 @@
+"""The silhouette of one object rendered alone, including what falls outside the image.
+
+BOP's ``px_count_all`` and ``bbox_obj`` (and so ``visib_fract``) count the whole silhouette
+on the image plane extended by one image size on every side. Only the window around the
+object's projected bounding box is rendered: an integer shift of the principal point keeps
+the pixel grid, so the result is exact and costs a fraction of a full render.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kpgen.geometry import project
+
+
+@dataclass
+class Silhouette:
+    """mask (h,w) bool of the window whose top-left pixel is (left, top) in image pixels."""
+
+    mask: np.ndarray
+    left: int
+    top: int
+
+    @property
+    def count(self) -> int:
+        return int(np.count_nonzero(self.mask))
+
+    def in_image(self, width: int, height: int) -> np.ndarray:
+        """(H,W) bool: the part of the silhouette inside the image."""
+        full = np.zeros((height, width), dtype=bool)
+        x0, y0 = max(self.left, 0), max(self.top, 0)
+        x1 = min(self.left + self.mask.shape[1], width)
+        y1 = min(self.top + self.mask.shape[0], height)
+        if x1 > x0 and y1 > y0:
+            full[y0:y1, x0:x1] = self.mask[y0 - self.top:y1 - self.top, x0 - self.left:x1 - self.left]
+        return full
+
+    def box(self):
+        """(x_min, y_min, x_max, y_max) inclusive, image pixels; None when empty."""
+        rows, cols = np.nonzero(self.mask.any(axis=1))[0], np.nonzero(self.mask.any(axis=0))[0]
+        if len(rows) == 0:
+            return None
+        return (int(cols[0]) + self.left, int(rows[0]) + self.top,
+                int(cols[-1]) + self.left, int(rows[-1]) + self.top)
+
+
+def silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, height: int) -> Silhouette:
+    """``model`` rendered alone at ``pose`` (4x4) on the image plane extended to
+    [-W, 2W) x [-H, 2H) pixels."""
+    lo, hi = np.array([-width, -height]), np.array([2 * width, 2 * height])
+    uv, z = project(K, pose, model.corners)
+    if np.all(z > 0):
+        lo = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, lo, hi)
+        hi = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, lo, hi)
+    if np.any(hi <= lo):
+        return Silhouette(np.zeros((0, 0), dtype=bool), 0, 0)
+    window = np.array(K, dtype=np.float64)
+    window[0, 2] -= lo[0]
+    window[1, 2] -= lo[1]
+    ids, _ = renderer.render_masks([(model, pose)], window, int(hi[0] - lo[0]), int(hi[1] - lo[1]))
+    return Silhouette(ids > 0, int(lo[0]), int(lo[1]))
