@@ -41,7 +41,7 @@ from kpgen.render.renderer import shared_renderer
 from kpgen.render.silhouette import silhouette
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, MANIFEST, Dataset, Sample, depth_to_mm, mm_to_depth, read_manifest,
-    shard_name, write_manifest, write_shard,
+    ShardWriter, shard_name, write_manifest,
 )
 
 __all__ = ["from_bop", "export_bop", "bop_bbox", "shard_box", "write_model_ply", "VISIB_TOLERANCE_MM"]
@@ -167,25 +167,24 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
     models = {o.id: load_model(o.mesh, units="mm", name=o.name) for o in library}
     done = _resumable_shards(out_dir, old, base["objects"])
     write_manifest(out_dir, dict(base, shards=done))
-    skip = sum(s["samples"] for s in done)
-    shards, pending, dropped = list(done), [], 0
-    todo = frames[skip:]
-    for count, frame in enumerate(todo, 1):
-        sample, lost = _frame_sample(frame, models, renderer, visib_tolerance_mm)
-        dropped += lost
-        if pending and pending[0].rgb.shape != sample.rgb.shape:
-            shards.append(write_shard(out_dir / shard_name(len(shards)), pending))
-            write_manifest(out_dir, dict(base, shards=shards))
-            pending = []
-        pending.append(sample)
-        if len(pending) == shard_size:
-            shards.append(write_shard(out_dir / shard_name(len(shards)), pending))
-            write_manifest(out_dir, dict(base, shards=shards))
-            pending = []
-        if progress is not None:
-            progress(count, len(todo))
-    if pending:
-        shards.append(write_shard(out_dir / shard_name(len(shards)), pending))
+    shards, dropped = list(done), 0
+    plan = _shard_plan(frames, shard_size, models)
+    finished = sum(len(chunk) for chunk, _ in plan[:len(done)])
+    for chunk, max_instances in plan[len(done):]:
+        height, width = _image_size(chunk[0].rgb)
+        writer = ShardWriter(out_dir / shard_name(len(shards)), len(chunk), height, width, max_instances)
+        try:
+            for position, frame in enumerate(chunk):
+                sample, lost = _frame_sample(frame, models, renderer, visib_tolerance_mm)
+                dropped += lost
+                writer.write(position, sample)
+                finished += 1
+                if progress is not None:
+                    progress(finished, len(frames))
+        except BaseException:
+            writer.abort()
+            raise
+        shards.append(writer.close())
         write_manifest(out_dir, dict(base, shards=shards))
     if done:
         notes.append(f"resumed: {len(done)} shard(s) already listed in {out_dir / MANIFEST} were kept")
@@ -403,6 +402,33 @@ def _read_depth_mm(path: Path, scale: float) -> np.ndarray:
         return raw
     mm = np.nan_to_num(raw.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0) * scale
     return np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+
+
+def _image_size(path: Path) -> tuple:
+    """(height, width) of an image, from its header only."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            return image.size[1], image.size[0]
+    except OSError as error:
+        raise InputError(f"cannot read image ({error})", path) from None
+
+
+def _shard_plan(frames: list, shard_size: int, models: dict) -> list:
+    """(frames, most instances) of each shard: runs of at most ``shard_size`` consecutive
+    frames of one image size, so that every shard is streamed to disk frame by frame."""
+    plan, chunk, size = [], [], None
+    for frame in frames:
+        frame_size = _image_size(frame.rgb)
+        if chunk and (len(chunk) == shard_size or frame_size != size):
+            plan.append(chunk)
+            chunk = []
+        chunk.append(frame)
+        size = frame_size
+    if chunk:
+        plan.append(chunk)
+    return [(c, max(sum(g[1] in models for g in f.gt) for f in c)) for c in plan]
 
 
 def _frame_sample(frame: _Frame, models: dict, renderer, tolerance_mm: float):

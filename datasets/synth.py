@@ -31,7 +31,7 @@ from kpgen.datasets.sensor import SensorModel, apply_sensor
 from kpgen.datasets.shards import Sample, depth_to_mm
 from kpgen.datasets.textures import procedural_image
 from kpgen.render.renderer import Light
-from kpgen.render.silhouette import silhouette
+from kpgen.render.silhouette import silhouettes
 
 # fx, fy, cx, cy, width, height
 INTRINSICS = {
@@ -58,7 +58,7 @@ class SceneSettings:
     repeats: bool = True
     occlusion: float = 0.3
     distractors: tuple = (0, 3)
-    camera_distance: tuple = (0.6, 1.2)
+    camera_distance: tuple = (0.6, 1.5)
     elevation_deg: tuple = (25.0, 80.0)
     intrinsics: object = "ycb"
     lights: tuple = (1, 3)
@@ -239,7 +239,7 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng) -> Scene:
                                                                              settings.distractors[1] + 1)))]
     models = [assets.objects[i] for i in chosen] + distractors
     if settings.placement == "table":
-        poses, table = _table_layout(assets, models, settings, rng)
+        poses, table = _table_layout(assets, models, settings, K, width, height, rng)
         others = [(m, p) for m, p in zip(distractors, poses[count:])] + [table]
     else:
         poses = _floating_layout(models, settings, K, width, height, rng)
@@ -249,9 +249,14 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng) -> Scene:
     return Scene(objects, others, K, width, height)
 
 
-def _table_layout(assets, models, settings, rng):
-    """Poses (camera frame) resting ``models`` on the table without overlap, and the table."""
-    placed = []  # (model, world pose, footprint centre xy, footprint radius)
+def _table_layout(assets, models, settings, K, width, height, rng):
+    """Poses (camera frame) resting ``models`` on the table without overlap, and the table.
+
+    The objects are packed into a disk whose radius grows with their footprints and shrinks
+    with ``occlusion``; the camera backs off (within its distance range) until the disk fits
+    in the view, and objects that find no free spot in it are left out.
+    """
+    placed = []  # [model, world pose, footprint centre xy, footprint radius]
     for model in models:
         transforms, probabilities = assets.stable_poses(model)
         rest = transforms[int(rng.choice(len(transforms), p=probabilities))]
@@ -262,7 +267,11 @@ def _table_layout(assets, models, settings, rng):
         radius = float(np.linalg.norm(points[:, :2] - centre, axis=1).max())
         placed.append([model, world, centre, radius])
     radii = np.array([p[3] for p in placed])
-    disk = max(radii.max(), np.sqrt((radii ** 2).sum()) * (2.2 - 1.8 * settings.occlusion))
+    packing = max(radii.max(), np.sqrt((radii ** 2).sum()) * (2.2 - 1.8 * settings.occlusion))
+    view = 0.8 * min(width / K[0, 0], height / K[1, 1]) / 2  # disk radius per metre of distance
+    low, high = settings.camera_distance
+    distance = float(np.clip(max(rng.uniform(low, high), packing / view), low, high))
+    disk = min(packing, view * distance)
     positions = []
     for model, world, centre, radius in placed:
         spot = None
@@ -280,8 +289,7 @@ def _table_layout(assets, models, settings, rng):
         positions.append((spot, radius))
     elevation = np.radians(rng.uniform(*settings.elevation_deg))
     azimuth = rng.uniform(0, 2 * np.pi)
-    distance = rng.uniform(*settings.camera_distance)
-    target = np.array([*rng.uniform(-0.3, 0.3, 2) * disk, 0.02])
+    target = np.array([*rng.uniform(-0.1, 0.1, 2) * disk, 0.02])
     eye = target + distance * np.array([np.cos(elevation) * np.cos(azimuth),
                                         np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
     camera = look_at(eye, target, up=(0, 0, 1))
@@ -359,8 +367,8 @@ def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: 
         instances = [(m, p) for _, m, p in scene.objects] + scene.others
         result = renderer.render(instances, scene.K, scene.width, scene.height, lit=True, lights=lights,
                                  ambient=ambient)
-        alone = [silhouette(renderer, m, p, scene.K, scene.width, scene.height).count
-                 for _, m, p in scene.objects]
+        alone = [shape.count for shape in silhouettes(renderer, [(m, p) for _, m, p in scene.objects],
+                                                      scene.K, scene.width, scene.height)]
     with timer("sensor"):
         empty = result.depth == 0
         rgb = np.where(empty[..., None], backdrop, result.rgb)

@@ -44,14 +44,51 @@ class Silhouette:
                 int(cols[-1]) + self.left, int(rows[-1]) + self.top)
 
 
-def silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, height: int) -> Silhouette:
-    """``model`` rendered alone at ``pose`` (4x4) on the image plane extended to
-    [-W, 2W) x [-H, 2H) pixels."""
+def _window(model, pose, K, width: int, height: int):
+    """(lo, hi) pixel corners of the window that holds the silhouette, within the 3x canvas."""
     lo, hi = np.array([-width, -height]), np.array([2 * width, 2 * height])
     uv, z = project(K, pose, model.corners)
     if np.all(z > 0):
-        lo = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, lo, hi)
-        hi = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, lo, hi)
+        lo, hi = (np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, lo, hi),
+                  np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, lo, hi))
+    return lo, hi
+
+
+def silhouettes(renderer, instances, K: np.ndarray, width: int, height: int) -> list:
+    """`Silhouette` of each of ``instances`` ((model, 4x4 pose) pairs) rendered alone.
+
+    Instances whose windows lie inside the image and do not overlap cannot hide each
+    other, so they share one full-image render; the others get a window render each.
+    """
+    windows = [_window(m, p, K, width, height) for m, p in instances]
+    inside = [bool(np.all(lo >= 0) and hi[0] <= width and hi[1] <= height) for lo, hi in windows]
+    result = [None] * len(instances)
+    groups = []  # lists of indices whose windows are pairwise disjoint
+    for i in (i for i in range(len(instances)) if inside[i]):
+        for group in groups:
+            if all(_disjoint(windows[i], windows[j]) for j in group):
+                group.append(i)
+                break
+        else:
+            groups.append([i])
+    for group in groups:
+        ids, _ = renderer.render_masks([instances[i] for i in group], K, width, height)
+        for k, i in enumerate(group, start=1):
+            result[i] = Silhouette(ids == k, 0, 0)
+    for i in (i for i in range(len(instances)) if not inside[i]):
+        result[i] = silhouette(renderer, *instances[i], K, width, height)
+    return result
+
+
+def _disjoint(a, b) -> bool:
+    (alo, ahi), (blo, bhi) = a, b
+    return bool(np.any(ahi <= blo) or np.any(bhi <= alo))
+
+
+def silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, height: int) -> Silhouette:
+    """``model`` rendered alone at ``pose`` (4x4) on the image plane extended to
+    [-W, 2W) x [-H, 2H) pixels."""
+    lo, hi = _window(model, pose, K, width, height)
     if np.any(hi <= lo):
         return Silhouette(np.zeros((0, 0), dtype=bool), 0, 0)
     window = np.array(K, dtype=np.float64)
