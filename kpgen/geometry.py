@@ -98,22 +98,26 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     and ``y' = (v - cy) / fy``. Where a neighbour has no reading the normal points back
     along the viewing ray.
     """
+    return np.stack(normal_components(depth, K), axis=-1)
+
+
+def normal_components(depth: np.ndarray, K: np.ndarray):
+    """The three (H,W) float32 components (x, y, z) of `normals_from_depth`."""
     z = depth.astype(np.float32)
     h, w = z.shape
     fx, fy = np.float32(K[0, 0]), np.float32(K[1, 1])
-    x = (np.arange(w, dtype=np.float32) - np.float32(K[0, 2])) / fx
-    y = (np.arange(h, dtype=np.float32) - np.float32(K[1, 2])) / fy
-    zu, zv = np.zeros_like(z), np.zeros_like(z)
-    zu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * 0.5
-    zv[1:-1] = (z[2:] - z[:-2]) * 0.5
+    x = ((np.arange(w, dtype=np.float32) - np.float32(K[0, 2])) / fx)[None, :]
+    y = ((np.arange(h, dtype=np.float32) - np.float32(K[1, 2])) / fy)[:, None]
+    gu, gv = np.zeros_like(z), np.zeros_like(z)
+    gu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * (0.5 * fx)
+    gv[1:-1] = (z[2:] - z[:-2]) * (0.5 * fy)
     present = z > 0
     complete = np.zeros_like(present)
     complete[1:-1, 1:-1] = (present[1:-1, 1:-1] & present[1:-1, 2:] & present[1:-1, :-2]
                             & present[2:, 1:-1] & present[:-2, 1:-1])
-    gu, gv = fx * zu, fy * zv
-    n = np.stack([gu, gv, -(z + gu * x[None, :] + gv * y[:, None])], axis=-1)
-    ray = np.stack([np.broadcast_to(-x[None, :], (h, w)), np.broadcast_to(-y[:, None], (h, w)),
-                    np.full((h, w), -1.0, np.float32)], axis=-1)
-    n = np.where(complete[..., None], n, ray)
-    n *= (1.0 / np.maximum(np.sqrt(np.einsum("ijk,ijk->ij", n, n)), 1e-20))[..., None]
-    return n
+    nz = -(z + gu * x + gv * y)
+    nx = np.where(complete, gu, -x)
+    ny = np.where(complete, gv, -y)
+    nz = np.where(complete, nz, np.float32(-1.0))
+    scale = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), np.float32(1e-20))
+    return nx * scale, ny * scale, nz * scale

@@ -6,7 +6,7 @@ albedo image once, from normals of the exact depth map, costs a few milliseconds
 
 import numpy as np
 
-from kpgen.geometry import backproject, normals_from_depth
+from kpgen.geometry import normal_components, backproject
 
 
 def shade(albedo: np.ndarray, depth: np.ndarray, K: np.ndarray, lights, ambient: float) -> np.ndarray:
@@ -17,22 +17,25 @@ def shade(albedo: np.ndarray, depth: np.ndarray, K: np.ndarray, lights, ambient:
     vector; "point" sits at its vector and falls off as 1 / max(1, d^2) with distance d (m).
     ``intensity`` scales each light (1 = full albedo when facing it).
     """
-    normals = normals_from_depth(depth, K)
-    light = np.full(depth.shape + (3,), ambient, dtype=np.float32)
+    nx, ny, nz = normal_components(depth, K)
+    light = [np.full(depth.shape, ambient, dtype=np.float32) for _ in range(3)]
     points = backproject(depth, K) if any(l.kind == "point" for l in lights) else None
     for l in lights:
         vector = np.asarray(l.vector, dtype=np.float32)
         if l.kind == "directional":
-            weight = normals @ (-vector / np.linalg.norm(vector))
+            tx, ty, tz = -vector / np.linalg.norm(vector)
+            weight = nx * tx + ny * ty + nz * tz
         elif l.kind == "point":
-            offset = vector - points
-            squared = np.einsum("ijk,ijk->ij", offset, offset)
-            weight = np.einsum("ijk,ijk->ij", normals, offset) / np.sqrt(np.maximum(squared, 1e-18))
+            ox, oy, oz = (vector[i] - points[..., i] for i in range(3))
+            squared = ox * ox + oy * oy + oz * oz
+            weight = (nx * ox + ny * oy + nz * oz) / np.sqrt(np.maximum(squared, 1e-18))
             weight /= np.maximum(squared, 1.0)
         else:
             raise ValueError(f"unknown light kind {l.kind!r}")
         np.maximum(weight, 0.0, out=weight)
-        light += (weight * np.float32(l.intensity))[..., None] * np.asarray(l.color, dtype=np.float32)
-    lit = albedo * np.minimum(light, 1.5)
-    lit = np.where((depth > 0)[..., None], lit, albedo)
-    return np.clip(lit, 0, 255).astype(np.uint8)
+        weight *= np.float32(l.intensity)
+        for channel, color in zip(light, l.color):
+            channel += weight * np.float32(color)
+    factor = np.minimum(np.stack(light, axis=-1), 1.5)
+    factor[depth <= 0] = 1.0
+    return np.clip(albedo * factor, 0, 255).astype(np.uint8)
