@@ -179,3 +179,40 @@ def test_bad_scene_settings_are_refused():
     with pytest.raises(InputError, match="placement"):
         settings_from_dict({"placement": "shelf"})
     assert SceneSettings().camera()[1:] == (640, 480)
+
+
+def _kpgen(*args):
+    return subprocess.run([sys.executable, "-m", "kpgen.cli.main", *map(str, args)], capture_output=True, text=True)
+
+
+def test_generate_reports_bad_input_in_one_line(tmp_path):
+    missing = _kpgen("scenes", "generate", "--objects", tmp_path / "nope.toml", "--out", tmp_path / "o",
+                     "--num-scenes", 2)
+    assert missing.returncode == 2 and "nope.toml" in missing.stderr and "Traceback" not in missing.stderr
+    config = tmp_path / "bad.toml"
+    config.write_text('placement = "shelf"\n')
+    bad = _kpgen("scenes", "generate", "--objects", tmp_path, "--out", tmp_path / "o", "--num-scenes", 2,
+                 "--config", config)
+    assert bad.returncode == 2 and "bad.toml" in bad.stderr and "placement" in bad.stderr
+    assert len([l for l in bad.stderr.splitlines() if l.startswith("kpgen: error")]) == 1
+
+
+def test_fill_depth_fills_the_real_kinect_frame(tmp_path):
+    import cv2
+
+    from conftest import LMO
+
+    source = asset(LMO / "test" / "000002" / "depth" / "000003.png")
+    out = tmp_path / "filled.png"
+    result = _kpgen("fill-depth", source, out)
+    assert result.returncode == 0, result.stderr
+    raw = cv2.imread(str(source), cv2.IMREAD_UNCHANGED)
+    filled = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert filled.dtype == np.uint16 and filled.shape == raw.shape
+    # Without extrapolation IP-Basic cannot reach the frame's empty top row and left band.
+    assert (filled[10:, 10:] == 0).sum() == 0 < (raw[10:, 10:] == 0).sum()
+    assert np.median(np.abs(filled[raw > 0].astype(int) - raw[raw > 0])) <= 10  # mm
+    not_depth = tmp_path / "colour.png"
+    cv2.imwrite(str(not_depth), np.zeros((8, 8, 3), np.uint8))
+    wrong = _kpgen("fill-depth", not_depth, tmp_path / "x.png")
+    assert wrong.returncode == 2 and "uint16" in wrong.stderr and not (tmp_path / "x.png").exists()
