@@ -109,7 +109,7 @@ def fill_depth(
         ValueError: on a non 2-D, empty, non floating, non finite or negative ``depth``, a
             non positive ``max_depth``, or an unknown ``method`` / ``blur``.
     """
-    depth = _validated_depth(depth)
+    depth = validated_depth(depth)
     _check_options(method, max_depth, blur)
     scale = float(max_depth) / _PAPER_MAX_DEPTH
     offset = float(max_depth) + _PAPER_BUFFER * scale
@@ -129,8 +129,9 @@ def fill_depth(
 # --------------------------------------------------------------------------- validation
 
 
-def _validated_depth(depth: np.ndarray) -> np.ndarray:
-    """Check ``depth`` and return it as a ``(H, W) float32`` array (metres)."""
+def validated_depth(depth: np.ndarray) -> np.ndarray:
+    """Check ``depth`` and return it as a C-contiguous ``(H, W) float32`` array (metres);
+    ValueError naming the problem otherwise."""
     arr = np.asarray(depth)
     if arr.ndim != 2:
         raise ValueError(f"depth must be a 2-D (H, W) array, got shape {arr.shape}")

@@ -71,6 +71,8 @@ import cv2
 import numpy as np
 import scipy.special
 
+from kpgen.datasets.holefill import validated_depth
+
 __all__ = [
     "KINDS",
     "SensorModel",
@@ -367,7 +369,7 @@ def discontinuity_mask(depth: np.ndarray, threshold_m: float, width_px: int) -> 
     Returns:
         ``(H, W) bool``, false where ``depth`` has no reading.
     """
-    depth = _validated_depth(depth)
+    depth = validated_depth(depth)
     mask, _, _ = _discontinuities(depth, float(threshold_m), int(width_px), need_range=False)
     return mask
 
@@ -410,7 +412,7 @@ def apply_sensor(
         TypeError: on a ``model`` that is not a :class:`SensorModel`, or ``rng=None`` (results
             must be reproducible: pass a seed).
     """
-    clean = _validated_depth(depth)
+    clean = validated_depth(depth)
     if not isinstance(model, SensorModel):
         raise TypeError(f"model must be a SensorModel, got {type(model).__name__}")
     gen = _generator(rng)
@@ -435,24 +437,6 @@ def apply_sensor(
 
 
 # --------------------------------------------------------------------------- validation
-
-
-def _validated_depth(depth: np.ndarray) -> np.ndarray:
-    """Check ``depth`` and return it as a C-contiguous ``(H, W) float32`` array (metres)."""
-    arr = np.asarray(depth)
-    if arr.ndim != 2 or arr.size == 0:
-        raise ValueError(f"depth must be a non-empty 2-D (H, W) array, got shape {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise ValueError(
-            f"depth must be a floating array in metres, got dtype {arr.dtype} "
-            "(convert uint16 millimetres with depth.astype(np.float32) / 1000)"
-        )
-    arr = np.ascontiguousarray(arr, dtype=np.float32)
-    if not np.isfinite(arr).all():
-        raise ValueError("depth must be finite (0 marks no reading, not NaN or inf)")
-    if (arr < 0).any():
-        raise ValueError("depth must be >= 0 (0 marks no reading)")
-    return arr
 
 
 def _generator(rng) -> np.random.Generator:

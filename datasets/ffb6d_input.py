@@ -1,0 +1,454 @@
+"""The FFB6D input pipeline: from one shard sample to the network's inputs.
+
+`build_inputs` turns a `kpgen.datasets.shards.Sample` into a dict of numpy arrays,
+`FFB6DDataset` does it for the samples of one or more dataset folders (a
+`torch.utils.data.Dataset`), and `collate` stacks such dicts into torch tensors.
+
+The contract (field names and shapes; N = ``InputConfig.n_points``, N_0 = N,
+N_{i+1} = N_i // ``sub_sampling``, i = 0..``n_stages``; H, W the image size; k =
+``InputConfig.knn`` = 16; n_kp keypoints per object; M instances):
+
+================  ==============================  ==================================================
+field             dtype, shape                    meaning
+================  ==============================  ==================================================
+rgb               float32 (3,H,W)                 the full image, [0,1]
+points            float32 (N,9)                   xyz (m, camera frame), rgb [0,1], unit normal
+choose            int64 (N,)                      flat pixel index v*W+u of each point
+xyz               list of n_stages+1 float32      stage i points (N_i,3); xyz[i+1] = xyz[i][:N_{i+1}]
+                  (N_i,3)
+neighbors         list of n_stages int64 (N_i,k)  KNN of each stage-i point among stage-i points
+                                                  (self included), nearest first
+pool              list of n_stages int64          KNN of each stage-(i+1) point among stage-i points
+                  (N_{i+1},k)                     (= neighbors[i][:N_{i+1}], the points are a prefix)
+up                list of n_stages int64 (N_i,1)  nearest stage-(i+1) point of each stage-i point
+r2p_enc, p2r_enc  lists, one per encoder fusion   see "Fusion" below
+r2p_dec, p2r_dec  lists, one per decoder fusion
+labels            int64 (N,)                      obj_id of the point's instance, 0 = background
+instance          int64 (N,)                      instance of the point (0..M-1), -1 = background
+keypoint_offset   float32 (n_kp,N,3)              keypoint (camera frame) minus point, on object
+                                                  points; 0 elsewhere
+center_offset     float32 (N,3)                   object centre minus point, likewise
+obj_id            int64 (M,)                      object id per instance
+pose              float32 (M,3,4)                 object to camera, metres
+keypoints_cam     float32 (M,n_kp,3)              keypoints in the camera frame, metres
+center_cam        float32 (M,3)                   centres in the camera frame, metres
+K                 float32 (3,3)                   intrinsics
+index, seed       int64 ()                        the item's index, the sample's generation seed
+================  ==============================  ==================================================
+
+Fusion. A fusion pairs a CNN feature map of stride ``s`` (size H_s x W_s with
+H_s = ceil(H / s), W_s = ceil(W / s), what a padded strided convolution gives) with the points of
+one point stage p. Its XYZ map is the camera-frame XYZ of the (filtered) filled depth
+(`kpgen.geometry.backproject`) resized to (H_s, W_s) with ``cv2.INTER_NEAREST``; a map pixel is
+*valid* when it has depth. Per fusion:
+
+- ``r2p`` int64 (N_p, k): the k valid map pixels (flat index r*W_s + c) nearest in 3D to each
+  stage-p point, nearest first. With fewer than k valid pixels the valid ones repeat (wrap);
+  with none at all, index 0.
+- ``p2r`` int64 (H_s*W_s, 1): the stage-p point nearest in 3D to each valid map pixel; for a pixel
+  without depth, the stage-p point nearest in the image plane (pixel distance between the
+  pixel's source position floor(c*W/W_s), floor(r*H/H_s) and the point's pixel).
+
+Default fusions (``InputConfig``):
+
+- encoder ``enc_fusions = ((4, 1), (8, 2), (8, 3), (8, 4))``: encoder fusion s (s = 0..3)
+  pairs point stage s+1 (the points after the s-th sub-sampling, as in FFB6D's RandLA-Net
+  encoder) with the CNN map of stride ``enc_strides[s]`` = (4, 8, 8, 8) (ResNet34-PSPNet:
+  stride 4 after the stem, then stride 8 with dilation).
+- decoder ``dec_fusions = ((8, 3), (4, 2), (2, 1))``: decoder fusion s (s = 0..2) pairs point
+  stage (3, 2, 1)[s] (the decoder's upsampled points) with the CNN map of stride (8, 4, 2)[s]
+  (PSP output, then each x2 upsampling). The last decoder layers (point stage 0, the full image)
+  need no index: the network gathers full-image CNN features with ``choose``. (The original
+  FFB6D code uses strides (4, 2, 2) for the same point stages: pass
+  ``dec_fusions=((4, 3), (2, 2), (2, 1))`` to match it.)
+
+KNN uses `scipy.spatial.cKDTree` (workers=1): one tree per point stage and per fusion map,
+each reused by every query against it.
+"""
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from kpgen.datasets.augment import AugmentConfig, augment_rgbd, background_files
+from kpgen.datasets.shards import Dataset as ShardDataset
+from kpgen.geometry import backproject, normals_from_depth
+
+STAGES = ("read", "augment", "points", "knn", "fusion", "targets")
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """Settings of the FFB6D inputs; the network side must match them (see the module docstring).
+
+    n_points: N, points per sample. min_points: fewer pixels with valid depth than this raise
+    ValueError. max_depth: metres; filled depth beyond it counts as no depth. n_stages: point
+    encoder stages, each sub-sampling by ``sub_sampling``. knn: neighbours per point (neighbors,
+    pool) and pixels per point (r2p). enc_fusions / dec_fusions: (cnn_stride, point_stage) pairs.
+    normal_filter_px: diameter of the edge-preserving (bilateral) filter applied to the depth
+    before `normals_from_depth` (0 = none); normal_filter_depth_m: its range sigma in metres;
+    normal_filter_sigma_px: its spatial sigma. The filter is for normals only: xyz stays the
+    unfiltered depth's. It removes the millimetre quantisation noise of uint16 depth, which
+    alone tilts central-difference normals by about 6 degrees (median) at 1 m.
+    """
+
+    n_points: int = 12288
+    min_points: int = 400
+    max_depth: float = 6.0
+    n_stages: int = 4
+    sub_sampling: int = 4
+    knn: int = 16
+    enc_fusions: tuple = ((4, 1), (8, 2), (8, 3), (8, 4))
+    dec_fusions: tuple = ((8, 3), (4, 2), (2, 1))
+    normal_filter_px: int = 7
+    normal_filter_depth_m: float = 0.01
+    normal_filter_sigma_px: float = 3.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "enc_fusions", tuple((int(s), int(p)) for s, p in self.enc_fusions))
+        object.__setattr__(self, "dec_fusions", tuple((int(s), int(p)) for s, p in self.dec_fusions))
+        if self.sub_sampling < 1 or self.n_stages < 1 or self.knn < 1:
+            raise ValueError("InputConfig: sub_sampling, n_stages and knn must be at least 1")
+        if self.n_points // self.sub_sampling ** self.n_stages < 1:
+            raise ValueError(f"InputConfig: n_points {self.n_points} leaves no point after "
+                             f"{self.n_stages} sub-samplings by {self.sub_sampling}")
+        if self.min_points < 1 or self.max_depth <= 0:
+            raise ValueError("InputConfig: min_points must be >= 1 and max_depth > 0")
+        for stride, stage in self.enc_fusions + self.dec_fusions:
+            if stride < 1 or not 0 <= stage <= self.n_stages:
+                raise ValueError(f"InputConfig: bad fusion (stride {stride}, point stage {stage})")
+
+    @property
+    def stage_sizes(self) -> list:
+        """[N_0, ..., N_{n_stages}]."""
+        sizes = [self.n_points]
+        for _ in range(self.n_stages):
+            sizes.append(sizes[-1] // self.sub_sampling)
+        return sizes
+
+    @property
+    def enc_strides(self) -> tuple:
+        return tuple(s for s, _ in self.enc_fusions)
+
+    @property
+    def dec_strides(self) -> tuple:
+        return tuple(s for s, _ in self.dec_fusions)
+
+
+def map_size(height: int, width: int, stride: int) -> tuple:
+    """(H_s, W_s) of the CNN map of ``stride``: ceil division."""
+    return -(-height // stride), -(-width // stride)
+
+
+class ObjectTable:
+    """Keypoints (n_kp,3) and centre (3,) in metres, object frame, per object id, from manifest
+    "objects" entries (dicts with id, keypoints, center). All objects need the same n_kp."""
+
+    def __init__(self, objects):
+        self.keypoints, self.center = {}, {}
+        counts = set()
+        for entry in objects:
+            oid = int(entry["id"])
+            kps = np.asarray(entry["keypoints"], dtype=np.float64).reshape(-1, 3)
+            self.keypoints[oid] = kps
+            self.center[oid] = np.asarray(entry["center"], dtype=np.float64).reshape(3)
+            counts.add(len(kps))
+        if len(counts) > 1:
+            raise ValueError(f"objects have different keypoint counts {sorted(counts)}; FFB6D needs one")
+        self.n_kp = counts.pop() if counts else 0
+
+    def lookup(self, obj_ids, name="sample"):
+        """(M,n_kp,3) keypoints and (M,3) centres of ``obj_ids``."""
+        missing = sorted({int(o) for o in obj_ids} - set(self.keypoints))
+        if missing:
+            raise ValueError(f"{name}: object ids {missing} are not in the object library")
+        kps = np.stack([self.keypoints[int(o)] for o in obj_ids]) if len(obj_ids) else np.zeros((0, self.n_kp, 3))
+        cen = np.stack([self.center[int(o)] for o in obj_ids]) if len(obj_ids) else np.zeros((0, 3))
+        return kps, cen
+
+
+class _Timer:
+    def __init__(self, timings):
+        self.timings = timings
+        self.last = time.perf_counter()
+
+    def lap(self, stage):
+        now = time.perf_counter()
+        if self.timings is not None:
+            self.timings[stage] = self.timings.get(stage, 0.0) + now - self.last
+        self.last = now
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    return cKDTree(np.asarray(points, dtype=np.float64), balanced_tree=False, compact_nodes=False)
+
+
+def _knn(tree: cKDTree, queries: np.ndarray, k: int) -> np.ndarray:
+    """(Q,k) int64 indices of the k nearest tree points, nearest first; wraps (repeats the
+    nearest ones) when the tree holds fewer than k points."""
+    n = tree.n
+    if len(queries) == 0:
+        return np.zeros((0, k), np.int64)
+    kk = min(k, n)
+    _, idx = tree.query(queries, k=kk, workers=1)
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(queries), kk)
+    if kk < k:
+        idx = idx[:, np.arange(k) % kk]
+    return idx
+
+
+def choose_points(valid: np.ndarray, n_points: int, min_points: int, rng: np.random.Generator,
+                  name: str = "sample") -> np.ndarray:
+    """(N,) int64 flat pixel indices of ``n_points`` pixels of the (H,W) bool mask ``valid``, in a
+    seeded random order; repeats the chosen order (wrap) when fewer valid pixels than N."""
+    pixels = np.flatnonzero(valid)
+    count = len(pixels)
+    if count < min_points:
+        raise ValueError(f"{name}: only {count} pixels with valid depth; at least {min_points} are needed")
+    if count >= n_points:
+        pick = rng.choice(count, n_points, replace=False)
+    else:
+        pick = np.resize(rng.permutation(count), n_points)
+    return pixels[pick].astype(np.int64)
+
+
+def smoothed_depth(depth: np.ndarray, config: InputConfig) -> np.ndarray:
+    """The depth (H,W) float32 m that normals are computed from (bilateral filter, see InputConfig)."""
+    if config.normal_filter_px <= 1:
+        return depth
+    out = cv2.bilateralFilter(depth, config.normal_filter_px, config.normal_filter_depth_m,
+                              config.normal_filter_sigma_px)
+    return np.where(depth > 0, out, np.float32(0)).astype(np.float32)
+
+
+def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
+                 augment: AugmentConfig | None = None, aug_rng=None, background_images=(),
+                 name: str = "sample", timings: dict | None = None) -> dict:
+    """The FFB6D inputs of one `Sample` (fields: module docstring).
+
+    objects: an `ObjectTable` or manifest "objects" entries. rng: Generator (or seed) for the
+    point choice; aug_rng: Generator for augmentation (default: ``rng``), used only when
+    ``augment`` is given. name: how errors call the sample. timings: seconds per stage are
+    added to it (keys of `STAGES` but "read").
+    """
+    rng = np.random.default_rng(rng)
+    table = objects if isinstance(objects, ObjectTable) else ObjectTable(objects)
+    timer = _Timer(timings)
+    rgb = np.asarray(sample.rgb)
+    h, w = rgb.shape[:2]
+    K = np.asarray(sample.K, dtype=np.float64)
+    depth = sample.depth_filled.astype(np.float32) * np.float32(0.001)
+    instance_map = np.asarray(sample.instance)
+    if augment is not None:
+        rgb, depth = augment_rgbd(rgb, depth, instance_map, augment,
+                                  rng if aug_rng is None else aug_rng, background_images)
+    timer.lap("augment")
+
+    # -- points ------------------------------------------------------------------------
+    valid = (depth > 0) & (depth <= config.max_depth)
+    depth = np.where(valid, depth, np.float32(0))
+    choose = choose_points(valid, config.n_points, config.min_points, rng, name)
+    xyz_map = backproject(depth, K)
+    normals = normals_from_depth(smoothed_depth(depth, config), K)
+    rgb_flat = rgb.reshape(-1, 3)
+    points = np.empty((config.n_points, 9), np.float32)
+    points[:, :3] = xyz_map.reshape(-1, 3)[choose]
+    points[:, 3:6] = rgb_flat[choose] * np.float32(1 / 255)
+    points[:, 6:] = normals.reshape(-1, 3)[choose]
+    rgb_chw = np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) * np.float32(1 / 255)
+    timer.lap("points")
+
+    # -- KNN pyramids ------------------------------------------------------------------
+    sizes = config.stage_sizes
+    xyz = [points[:n, :3] for n in sizes]
+    xyz = [np.ascontiguousarray(x) for x in xyz]
+    trees = [_tree(x) for x in xyz]
+    neighbors, pool, up = [], [], []
+    k = config.knn
+    for i in range(config.n_stages):
+        nb = _knn(trees[i], xyz[i], k)
+        neighbors.append(nb)
+        pool.append(np.ascontiguousarray(nb[:sizes[i + 1]]))
+        up.append(_knn(trees[i + 1], xyz[i], 1))
+    timer.lap("knn")
+
+    # -- fusion indices ----------------------------------------------------------------
+    maps = {}
+    u_pts = (choose % w).astype(np.float64)
+    v_pts = (choose // w).astype(np.float64)
+
+    def fusion(stride, stage):
+        if stride not in maps:
+            hs, ws = map_size(h, w, stride)
+            small = cv2.resize(xyz_map, (ws, hs), interpolation=cv2.INTER_NEAREST).reshape(-1, 3)
+            ok = small[:, 2] > 0
+            good = np.flatnonzero(ok)
+            maps[stride] = (small, ok, good, _tree(small[good]) if len(good) else None, (hs, ws))
+        small, ok, good, pix_tree, (hs, ws) = maps[stride]
+        pts = xyz[stage]
+        if pix_tree is None:
+            r2p = np.zeros((len(pts), k), np.int64)
+        else:
+            r2p = good[_knn(pix_tree, pts, k)]
+        p2r = np.empty((hs * ws, 1), np.int64)
+        p2r[ok] = _knn(trees[stage], small[ok], 1)
+        bad = np.flatnonzero(~ok)
+        if len(bad):
+            src_u = np.floor((bad % ws) * (w / ws))
+            src_v = np.floor((bad // ws) * (h / hs))
+            tree2d = cKDTree(np.column_stack([u_pts[:len(pts)], v_pts[:len(pts)]]),
+                             balanced_tree=False, compact_nodes=False)
+            p2r[bad] = _knn(tree2d, np.column_stack([src_u, src_v]), 1)
+        return r2p, p2r
+
+    enc = [fusion(s, p) for s, p in config.enc_fusions]
+    dec = [fusion(s, p) for s, p in config.dec_fusions]
+    timer.lap("fusion")
+
+    # -- labels and targets ------------------------------------------------------------
+    obj_id = np.asarray(sample.obj_id, dtype=np.int64)
+    pose = np.asarray(sample.pose, dtype=np.float64).reshape(-1, 3, 4)
+    m = len(obj_id)
+    inst = instance_map.reshape(-1)[choose].astype(np.int64) - 1
+    if inst.max(initial=-1) >= m:
+        raise ValueError(f"{name}: the instance map names instance {int(inst.max())} but the sample has {m}")
+    kp_obj, cen_obj = table.lookup(obj_id, name)
+    R, t = pose[:, :, :3], pose[:, :, 3]
+    kp_cam = np.einsum("mij,mkj->mki", R, kp_obj) + t[:, None, :]
+    cen_cam = np.einsum("mij,mj->mi", R, cen_obj) + t
+    kp_cam32, cen_cam32 = kp_cam.astype(np.float32), cen_cam.astype(np.float32)
+    on = inst >= 0
+    labels = np.zeros(config.n_points, np.int64)
+    labels[on] = obj_id[inst[on]]
+    n_kp = table.n_kp
+    keypoint_offset = np.zeros((n_kp, config.n_points, 3), np.float32)
+    center_offset = np.zeros((config.n_points, 3), np.float32)
+    if on.any():
+        p_on = points[on, :3]
+        keypoint_offset[:, on] = kp_cam32[inst[on]].transpose(1, 0, 2) - p_on[None]
+        center_offset[on] = cen_cam32[inst[on]] - p_on
+    timer.lap("targets")
+
+    return {
+        "rgb": rgb_chw, "points": points, "choose": choose,
+        "xyz": xyz, "neighbors": neighbors, "pool": pool, "up": up,
+        "r2p_enc": [e[0] for e in enc], "p2r_enc": [e[1] for e in enc],
+        "r2p_dec": [d[0] for d in dec], "p2r_dec": [d[1] for d in dec],
+        "labels": labels, "instance": inst,
+        "keypoint_offset": keypoint_offset, "center_offset": center_offset,
+        "obj_id": obj_id, "pose": pose.astype(np.float32), "keypoints_cam": kp_cam32,
+        "center_cam": cen_cam32, "K": K.astype(np.float32),
+        "index": np.int64(-1), "seed": np.int64(getattr(sample, "seed", -1)),
+    }
+
+
+class FFB6DDataset(torch.utils.data.Dataset):
+    """FFB6D inputs of the samples of one or more dataset folders, concatenated in order.
+
+    augment: an `AugmentConfig` (or True for the defaults) for synthetic training data; None or
+    False (the default) for real and validation data. Item ``i`` in epoch ``e`` draws from
+    generators seeded by ``SeedSequence([seed, e, i])`` (one child for the point choice, one for
+    augmentation, so the point choice does not depend on augmentation): the same seed, epoch and
+    index give the same bytes, in any worker. HDF5 files open lazily, one handle per process.
+    """
+
+    def __init__(self, folders, config: InputConfig | None = None, augment=None, seed: int = 0):
+        if isinstance(folders, (str, Path)):
+            folders = [folders]
+        self.folders = [Path(f) for f in folders]
+        if not self.folders:
+            raise ValueError("FFB6DDataset needs at least one dataset folder")
+        self.config = config or InputConfig()
+        self.augment = AugmentConfig() if augment is True else (augment or None)
+        if int(seed) < 0:
+            raise ValueError("seed must be >= 0")
+        self.seed = int(seed)
+        self.epoch = 0
+        self._datasets = [ShardDataset(f) for f in self.folders]
+        self.tables = [ObjectTable(d.objects) for d in self._datasets]
+        counts = {t.n_kp for t in self.tables if t.keypoints}
+        if len(counts) > 1:
+            raise ValueError(f"the datasets have different keypoint counts {sorted(counts)}")
+        self._starts = np.cumsum([0] + [len(d) for d in self._datasets])
+        self._backgrounds = background_files(self.augment.background_folder) if self.augment else []
+        self.timings = None  # set to a dict to accumulate seconds per stage (see STAGES)
+
+    def set_epoch(self, epoch: int):
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_datasets"] = None  # re-opened per process: no HDF5 handle crosses a pickle
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def locate(self, index: int) -> tuple:
+        """(folder number, index in that folder) of item ``index``."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"item {index} is outside 0..{len(self) - 1}")
+        part = int(np.searchsorted(self._starts, index, side="right") - 1)
+        return part, index - int(self._starts[part])
+
+    def generators(self, index: int) -> tuple:
+        """(point-choice Generator, augmentation Generator) of item ``index`` this epoch."""
+        choice_ss, aug_ss = np.random.SeedSequence([self.seed, self.epoch, int(index)]).spawn(2)
+        return np.random.default_rng(choice_ss), np.random.default_rng(aug_ss)
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        part, local = self.locate(index)
+        if self._datasets is None:
+            self._datasets = [ShardDataset(f) for f in self.folders]
+        start = time.perf_counter()
+        sample = self._datasets[part][local]
+        if self.timings is not None:
+            self.timings["read"] = self.timings.get("read", 0.0) + time.perf_counter() - start
+        choice_rng, aug_rng = self.generators(index)
+        out = build_inputs(sample, self.tables[part], self.config, choice_rng, self.augment, aug_rng,
+                           self._backgrounds, name=f"sample {local} of {self.folders[part]}",
+                           timings=self.timings)
+        out["index"] = np.int64(index)
+        return out
+
+
+PAD_FLOAT = ("pose", "keypoints_cam", "center_cam")
+
+
+def collate(batch: list) -> dict:
+    """Stack per-sample dicts of `build_inputs` into torch tensors with a leading batch axis B.
+
+    Lists of per-stage arrays stay lists (of (B, ...) tensors). The per-instance ground truth
+    (obj_id, pose, keypoints_cam, center_cam) is padded to the batch's largest M with -1
+    (obj_id) and NaN (the others), as in the shards.
+    """
+    if not batch:
+        raise ValueError("collate needs at least one sample")
+    out = {}
+    m = max(len(b["obj_id"]) for b in batch)
+    for key, first in batch[0].items():
+        if isinstance(first, list):
+            out[key] = [torch.from_numpy(np.stack([b[key][i] for b in batch])) for i in range(len(first))]
+        elif key == "obj_id" or key in PAD_FLOAT:
+            fill = -1 if key == "obj_id" else np.nan
+            arrays = []
+            for b in batch:
+                a = np.asarray(b[key])
+                pad = np.full((m - len(a), *a.shape[1:]), fill, dtype=a.dtype)
+                arrays.append(np.concatenate([a, pad]))
+            out[key] = torch.from_numpy(np.stack(arrays))
+        else:
+            shapes = {np.shape(b[key]) for b in batch}
+            if len(shapes) > 1:
+                raise ValueError(f"collate: field {key!r} has different shapes {sorted(shapes)} in one batch")
+            out[key] = torch.from_numpy(np.stack([np.asarray(b[key]) for b in batch]))
+    return out
