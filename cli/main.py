@@ -165,12 +165,15 @@ def examples_command(out_dir, seed):
 
 def _register_subcommands():
     """Command groups that live in their own modules."""
+    from kpgen.cli.model import model_info_command, train_command
     from kpgen.cli.scenes import fill_depth_command, scenes
     from kpgen.cli.shards import shards
 
     main.add_command(scenes)
     main.add_command(shards)
     main.add_command(fill_depth_command)
+    main.add_command(model_info_command)
+    main.add_command(train_command)
 
 
 _register_subcommands()

@@ -96,30 +96,34 @@ def augment_rgbd(rgb: np.ndarray, depth: np.ndarray, instance: np.ndarray, confi
         bg = random_background(rng, h, w, background_images)
         out = np.where((instance == 0)[..., None], bg, out)
     if rng.random() < config.p_color:
-        f = out.astype(np.float32)
         b = 1.0 + rng.uniform(-config.brightness, config.brightness)
         c = 1.0 + rng.uniform(-config.contrast, config.contrast)
         s = 1.0 + rng.uniform(-config.saturation, config.saturation)
-        grey = f @ np.float32([0.299, 0.587, 0.114])
-        f = grey[..., None] + (f - grey[..., None]) * np.float32(s)
-        mean = np.float32(grey.mean())
-        f = (f - mean) * np.float32(c) + mean
-        out = np.clip(f * np.float32(b), 0, 255).astype(np.uint8)
+        out = np.ascontiguousarray(out)
+        grey = cv2.cvtColor(out, cv2.COLOR_RGB2GRAY)
+        out = cv2.addWeighted(out, s, cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB), 1.0 - s, 0.0)  # saturation
+        mean = float(cv2.mean(grey)[0])
+        lut = np.clip(((np.arange(256) - mean) * c + mean) * b, 0, 255)  # contrast, brightness
+        out = cv2.LUT(out, np.rint(lut).astype(np.uint8))
     if rng.random() < config.p_hsv:
-        hsv = cv2.cvtColor(np.ascontiguousarray(out), cv2.COLOR_RGB2HSV).astype(np.int16)
+        hsv = cv2.cvtColor(np.ascontiguousarray(out), cv2.COLOR_RGB2HSV)
         dh = int(np.rint(rng.uniform(-config.hue_shift, config.hue_shift)))
         ds = int(np.rint(rng.uniform(-config.sat_shift, config.sat_shift)))
         dv = int(np.rint(rng.uniform(-config.val_shift, config.val_shift)))
-        hsv[..., 0] = (hsv[..., 0] + dh) % 180
-        hsv[..., 1] = np.clip(hsv[..., 1] + ds, 0, 255)
-        hsv[..., 2] = np.clip(hsv[..., 2] + dv, 0, 255)
-        out = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)
+        i = np.arange(256)
+        lut = np.stack([(i + dh) % 180, np.clip(i + ds, 0, 255), np.clip(i + dv, 0, 255)], -1)
+        hsv = cv2.LUT(hsv, lut.astype(np.uint8)[None])
+        out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
     if rng.random() < config.p_blur:
         sigma = float(rng.uniform(*config.blur_sigma))
         out = cv2.GaussianBlur(np.ascontiguousarray(out), (0, 0), sigma)
     if rng.random() < config.p_rgb_noise:
-        noise = rng.normal(0.0, config.rgb_noise_std, out.shape).astype(np.float32)
-        out = np.clip(out.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+        # OpenCV's generator, seeded from ``rng`` (deterministic), is 5x faster than numpy's here
+        cv2.setRNGSeed(int(rng.integers(2 ** 31)))
+        noise = np.empty(out.shape, np.int16)
+        cv2.randn(noise, (0.0, 0.0, 0.0), (float(config.rgb_noise_std),) * 3)  # per channel
+        out = cv2.add(np.ascontiguousarray(out).astype(np.int16), noise)
+        out = np.clip(out, 0, 255).astype(np.uint8)
     out_depth = depth
     if rng.random() < config.p_depth_noise:
         z = depth.astype(np.float32)

@@ -55,12 +55,12 @@ Default fusions (``InputConfig``):
   pairs point stage s+1 (the points after the s-th sub-sampling, as in FFB6D's RandLA-Net
   encoder) with the CNN map of stride ``enc_strides[s]`` = (4, 8, 8, 8) (ResNet34-PSPNet:
   stride 4 after the stem, then stride 8 with dilation).
-- decoder ``dec_fusions = ((8, 3), (4, 2), (2, 1))``: decoder fusion s (s = 0..2) pairs point
-  stage (3, 2, 1)[s] (the decoder's upsampled points) with the CNN map of stride (8, 4, 2)[s]
-  (PSP output, then each x2 upsampling). The last decoder layers (point stage 0, the full image)
-  need no index: the network gathers full-image CNN features with ``choose``. (The original
-  FFB6D code uses strides (4, 2, 2) for the same point stages: pass
-  ``dec_fusions=((4, 3), (2, 2), (2, 1))`` to match it.)
+- decoder ``dec_fusions = ((4, 3), (2, 2), (2, 1))``: decoder fusion s (s = 0..2) pairs point
+  stage (3, 2, 1)[s] (the decoder's upsampled points) with the CNN map of stride (4, 2, 2)[s]
+  (after PSPNet's first and second x2 up-sampling and its 1x1 convolution), as the official
+  FFB6D and `kpgen.model` do (`kpgen.model.inputs.pipeline_config` builds the matching
+  config). The last decoder layers (point stage 0, the full image) need no index: the network
+  gathers full-image CNN features with ``choose``.
 
 KNN uses `scipy.spatial.cKDTree` (workers=1): one tree per point stage and per fusion map,
 each reused by every query against it.
@@ -104,7 +104,7 @@ class InputConfig:
     sub_sampling: int = 4
     knn: int = 16
     enc_fusions: tuple = ((4, 1), (8, 2), (8, 3), (8, 4))
-    dec_fusions: tuple = ((8, 3), (4, 2), (2, 1))
+    dec_fusions: tuple = ((4, 3), (2, 2), (2, 1))
     normal_filter_px: int = 7
     normal_filter_depth_m: float = 0.01
     normal_filter_sigma_px: float = 3.0
@@ -185,7 +185,8 @@ class _Timer:
 
 
 def _tree(points: np.ndarray) -> cKDTree:
-    return cKDTree(np.asarray(points, dtype=np.float64), balanced_tree=False, compact_nodes=False)
+    # balanced trees: building costs a little more, querying (the bulk of the work) less
+    return cKDTree(np.asarray(points, dtype=np.float64))
 
 
 def _knn(tree: cKDTree, queries: np.ndarray, k: int) -> np.ndarray:
@@ -258,9 +259,9 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
     rgb_flat = rgb.reshape(-1, 3)
     points = np.empty((config.n_points, 9), np.float32)
     points[:, :3] = xyz_map.reshape(-1, 3)[choose]
-    points[:, 3:6] = rgb_flat[choose] * np.float32(1 / 255)
+    points[:, 3:6] = rgb_flat[choose] / np.float32(255)
     points[:, 6:] = normals.reshape(-1, 3)[choose]
-    rgb_chw = np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) * np.float32(1 / 255)
+    rgb_chw = np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / np.float32(255)
     timer.lap("points")
 
     # -- KNN pyramids ------------------------------------------------------------------
@@ -278,7 +279,7 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
     timer.lap("knn")
 
     # -- fusion indices ----------------------------------------------------------------
-    maps = {}
+    maps, trees2d = {}, {}
     u_pts = (choose % w).astype(np.float64)
     v_pts = (choose // w).astype(np.float64)
 
@@ -301,9 +302,9 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
         if len(bad):
             src_u = np.floor((bad % ws) * (w / ws))
             src_v = np.floor((bad // ws) * (h / hs))
-            tree2d = cKDTree(np.column_stack([u_pts[:len(pts)], v_pts[:len(pts)]]),
-                             balanced_tree=False, compact_nodes=False)
-            p2r[bad] = _knn(tree2d, np.column_stack([src_u, src_v]), 1)
+            if stage not in trees2d:
+                trees2d[stage] = cKDTree(np.column_stack([u_pts[:len(pts)], v_pts[:len(pts)]]))
+            p2r[bad] = _knn(trees2d[stage], np.column_stack([src_u, src_v]), 1)
         return r2p, p2r
 
     enc = [fusion(s, p) for s, p in config.enc_fusions]

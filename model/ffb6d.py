@@ -1,0 +1,304 @@
+"""The FFB6D network (He et al., CVPR 2021): full-flow bidirectional RGB / point fusion.
+
+Architecture (widths of ``FFB6DConfig.ycb()``):
+
+- RGB branch: ImageNet normalisation, ResNet34 at output stride 8 (``kpgen.model.resnet``),
+  PSPNet pyramid pooling (bins 1, 2, 3, 6 -> 1024 channels) on layer4, three PSPNet up-sampling
+  stages (x2 bilinear + 3x3 conv + BN + PReLU: 256, 64, 64 channels) and 1x1 convolutions.
+  Encoder stages seen by the fusion: layer1 (64 ch, H/4), layer2 (128, H/8), layer3+layer4
+  (512, H/8), PSP + dropout (1024, H/8). Decoder stages: up_1 + dropout (256, H/4), up_2 +
+  dropout (64, H/2), a 1x1 conv (64, H/2); then up_3 and the final 1x1 conv (64, H).
+- Point branch (RandLA-Net, ``kpgen.model.randla``): shared FC stem 9 -> 8, four dilated
+  residual encoder stages (d_out 32, 64, 128, 256 -> 64, 128, 256, 512 channels, K = 16) each
+  followed by random sub-sampling by 4 (max-pooling over the K nearest stage-i points of each
+  kept point), four decoder stages (nearest up-sampling, skip concatenation, shared MLP:
+  256, 128, 64, 64 channels).
+- Fusion after every encoder stage and the first three decoder stages, both directions, each
+  from the pre-fusion features of both branches:
+  pixel-to-point: gather the 16 nearest pixels of each point (in the stage's XYZ map), max-pool,
+  shared MLP to the point width, concatenate with the point features, shared MLP;
+  point-to-pixel: shared MLP of the point features to the pixel width, copy each pixel's nearest
+  point feature, concatenate with the pixel features, shared 1x1 conv.
+- Dense RGB-D feature: the final 64-channel pixel features at the N points (``choose``) and the
+  64-channel point features, concatenated (128); heads MLP[128, 128, 128, 128, out] for semantic
+  segmentation (n_classes), the centre offset (3) and the keypoint offsets (n_keypoints x 3).
+
+Trainable parameters of ``FFB6DConfig.ycb()``: 33,857,132, the official implementation's
+33,852,972 plus 4,160 (+0.012 %; the separate 1x1 conv below); ``tests/test_model.py`` derives
+the count.
+
+Deliberate deviations from the official code (ethnhe/FFB6D), all documented here:
+
+1. RGB normalisation inside the model. The official feeds raw 0-255 RGB into an ImageNet-
+   pretrained ResNet; here the input is RGB in [0, 1] and the model subtracts the ImageNet mean
+   and divides by the std (``config.normalize_rgb``, buffers not saved in the state dict).
+2. BatchNorm momentum in PyTorch's sense. The official RandLA/FFB6D utilities pass
+   ``momentum=0.99`` (meant as a TensorFlow-style decay) to torch's BatchNorm, where it weighs
+   the *new* batch statistic, so running statistics are almost only the last batch. Here every
+   BatchNorm uses ``config.bn_momentum`` = 0.01 in torch's sense (the decay 0.99 that was meant)
+   and ``config.bn_eps`` = 1e-5 (official: 1e-6 in the RandLA layers).
+3. No LogSoftmax as a feature non-linearity. The official PSPNet ``final`` block is
+   Conv2d(64, 64, 1) + LogSoftmax and its output is used as a feature map; here the 1x1
+   convolutions are linear (followed by the fusion / head MLPs, which have BN + ReLU).
+4. The official applies that one ``final`` block twice with shared weights: as decoder stage 2
+   (at H/2) and after up_3 (at H). Here these are two separate 1x1 convolutions (``psp.mid_conv``
+   and ``psp.final_conv``), +4,160 parameters; a shared block fed two different feature levels
+   is not a documented design choice of the paper.
+5. Outputs as documented below: ``center_offset`` is (B, N, 3) (official (B, 1, N, 3)).
+6. The dilated ResNet follows torchvision's ``replace_stride_with_dilation`` pattern (the first
+   3x3 conv of layer3 / layer4 keeps dilation 1 / 2, the others use 2 / 4); the official
+   extractor's first-block dilation may differ. No parameter changes; ImageNet weights load as
+   for torchvision's resnet34 (``kpgen.model.resnet.load_backbone``).
+7. Input images must be multiples of 8 (so the x2 up-sampling stages land on the encoder
+   sizes); the default point count is 12288 (the official samples 480*640//24 = 12800), any
+   N with N // 64 >= 16 works.
+8. Switches (``fuse_encoder``, ``fuse_decoder``, ``fuse_r2p``, ``fuse_p2r``) for the paper's
+   ablations; a switched-off fusion builds no layers and passes features through.
+
+Everything is pure PyTorch (no compiled ops); neighbour look-ups are ``torch.gather``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import FFB6DConfig
+from .inputs import FFB6DInputs
+from .psp import PyramidPooling, UpStage
+from .randla import (DilatedResidualBlock, SharedMLP, gather_neighbors, max_pool_neighbors,
+                     nearest_interpolate)
+from .resnet import ResNet
+
+OFFICIAL_YCB_PARAMETERS = 33_852_972
+
+
+class FusionStage(nn.Module):
+    """Bidirectional fusion of one stage; either direction may be absent (then identity)."""
+
+    def __init__(self, rgb_channels: int, point_channels: int, r2p: bool, p2r: bool, **bn):
+        super().__init__()
+        self.r2p_pre = self.r2p_fuse = self.p2r_pre = self.p2r_fuse = None
+        if r2p:
+            self.r2p_pre = SharedMLP(rgb_channels, point_channels, dim=1, **bn)
+            self.r2p_fuse = SharedMLP(2 * point_channels, point_channels, dim=1, **bn)
+        if p2r:
+            self.p2r_pre = SharedMLP(point_channels, rgb_channels, dim=1, **bn)
+            self.p2r_fuse = SharedMLP(2 * rgb_channels, rgb_channels, dim=2, **bn)
+
+    def forward(self, rgb: torch.Tensor, pts: torch.Tensor, r2p_idx, p2r_idx):
+        """rgb (B, Cr, h, w), pts (B, Cp, M), r2p_idx (B, M, R), p2r_idx (B, h*w, 1)."""
+        b, cr, h, w = rgb.shape
+        rgb_out, pts_out = rgb, pts
+        if self.p2r_pre is not None:
+            to_pix = nearest_interpolate(self.p2r_pre(pts), p2r_idx).view(b, cr, h, w)
+            rgb_out = self.p2r_fuse(torch.cat([rgb, to_pix], dim=1))
+        if self.r2p_pre is not None:
+            to_pts = self.r2p_pre(max_pool_neighbors(rgb.reshape(b, cr, h * w), r2p_idx))
+            pts_out = self.r2p_fuse(torch.cat([pts, to_pts], dim=1))
+        return rgb_out, pts_out
+
+
+class PSPDecoder(nn.Module):
+    """The PSPNet part of the RGB branch: pyramid pooling, up-sampling stages, 1x1 convs."""
+
+    def __init__(self, cfg: FFB6DConfig, **bn):
+        super().__init__()
+        up = cfg.up_channels
+        self.ppm = PyramidPooling(cfg.resnet_widths[3], cfg.psp_channels, cfg.psp_bins)
+        self.drop_psp = nn.Dropout2d(cfg.psp_dropout)
+        self.up1 = UpStage(cfg.psp_channels, up[0], **bn)
+        self.up2 = UpStage(up[0], up[1], **bn)
+        self.drop_up = nn.Dropout2d(cfg.up_dropout)
+        self.mid_conv = nn.Conv2d(up[1], cfg.rgb_out_channels, 1)
+        self.up3 = UpStage(cfg.rgb_out_channels, up[2], **bn)
+        self.final_conv = nn.Conv2d(up[2], cfg.rgb_out_channels, 1)
+
+
+class Head(nn.Sequential):
+    """MLP[C, hidden..., out] on (B, C, N): 1x1 conv + BN + ReLU per hidden layer, linear out."""
+
+    def __init__(self, in_channels: int, hidden, out_channels: int, **bn):
+        mods, c = [], in_channels
+        for hdim in hidden:
+            mods.append(SharedMLP(c, hdim, dim=1, **bn))
+            c = hdim
+        mods.append(nn.Conv1d(c, out_channels, 1))
+        super().__init__(*mods)
+
+
+class FFB6D(nn.Module):
+    """FFB6D; ``forward(FFB6DInputs) -> dict`` with
+
+    seg: (B, n_classes, N) logits; center_offset: (B, N, 3) offset from each point to its
+    object's centre (m); keypoint_offset: (B, n_keypoints, N, 3) offsets to each keypoint (m).
+    """
+
+    def __init__(self, config: FFB6DConfig | None = None):
+        super().__init__()
+        cfg = self.config = config or FFB6DConfig.ycb()
+        bn = dict(bn_momentum=cfg.bn_momentum, bn_eps=cfg.bn_eps)
+        self.register_buffer("rgb_mean", torch.tensor(cfg.rgb_mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("rgb_std", torch.tensor(cfg.rgb_std).view(1, 3, 1, 1), persistent=False)
+
+        self.resnet = ResNet(cfg.resnet_layers, cfg.resnet_widths, **bn)
+        self.psp = PSPDecoder(cfg, **bn)
+
+        self.point_stem = SharedMLP(cfg.in_channels, cfg.point_stem_channels, dim=1, **bn)
+        blocks, d_in = [], cfg.point_stem_channels
+        for d in cfg.randla_d_out:
+            blocks.append(DilatedResidualBlock(d_in, d, **bn))
+            d_in = 2 * d
+        self.encoder = nn.ModuleList(blocks)
+        pc, dec = cfg.point_channels, cfg.decoder_point_channels
+        skip = (pc[2], pc[1], pc[0], pc[0])  # level 3, 2, 1 fused outputs; stage-0 block output
+        dec_blocks, c = [], pc[3]
+        for j in range(4):
+            dec_blocks.append(SharedMLP(skip[j] + c, dec[j], dim=1, **bn))
+            c = dec[j]
+        self.decoder = nn.ModuleList(dec_blocks)
+
+        self.fusion = nn.ModuleDict(dict(
+            encoder=nn.ModuleList(
+                FusionStage(cr, cp, f and cfg.fuse_r2p, f and cfg.fuse_p2r, **bn)
+                for cr, cp, f in zip(cfg.rgb_encoder_channels, pc, cfg.fuse_encoder)),
+            decoder=nn.ModuleList(
+                FusionStage(cr, cp, f and cfg.fuse_r2p, f and cfg.fuse_p2r, **bn)
+                for cr, cp, f in zip(cfg.rgb_decoder_channels, dec[:3], cfg.fuse_decoder)),
+        ))
+
+        c = cfg.dense_channels
+        self.heads = nn.ModuleDict(dict(
+            seg=Head(c, cfg.head_channels, cfg.n_classes, **bn),
+            center=Head(c, cfg.head_channels, 3, **bn),
+            keypoints=Head(c, cfg.head_channels, 3 * cfg.n_keypoints, **bn),
+        ))
+
+    # ------------------------------------------------------------------ RGB stages
+    def normalize(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) RGB in [0, 1] -> ImageNet-normalised (identity if switched off)."""
+        if not self.config.normalize_rgb:
+            return rgb
+        return (rgb - self.rgb_mean) / self.rgb_std
+
+    def _rgb_encoder_stage(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        r, p = self.resnet, self.psp
+        if i == 0:
+            return r.layer1(x)
+        if i == 1:
+            return r.layer2(x)
+        if i == 2:
+            return r.layer4(r.layer3(x))
+        return p.drop_psp(p.ppm(x))
+
+    def _rgb_decoder_stage(self, j: int, x: torch.Tensor) -> torch.Tensor:
+        p = self.psp
+        if j == 0:
+            return p.drop_up(p.up1(x))
+        if j == 1:
+            return p.drop_up(p.up2(x))
+        return p.mid_conv(x)
+
+    def rgb_branch(self, rgb: torch.Tensor) -> torch.Tensor:
+        """The RGB branch alone, without fusion: (B, 3, H, W) in [0, 1] -> (B, C, H, W)."""
+        x = self.resnet.stem(self.normalize(rgb))
+        for i in range(4):
+            x = self._rgb_encoder_stage(i, x)
+        for j in range(3):
+            x = self._rgb_decoder_stage(j, x)
+        return self.psp.final_conv(self.psp.up3(x))
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, inputs: FFB6DInputs) -> dict:
+        cfg = self.config
+        inputs.validate(cfg)  # shapes only (cheap); index ranges: inputs.validate(cfg, True)
+        b, _, h, w = inputs.rgb.shape
+        n = inputs.points.shape[1]
+        enc_fuse, dec_fuse = self.fusion["encoder"], self.fusion["decoder"]
+
+        rgb = self.resnet.stem(self.normalize(inputs.rgb))
+        pts = self.point_stem(inputs.points.transpose(1, 2))  # (B, C, N)
+
+        skips = []
+        for i in range(4):
+            rgb0 = self._rgb_encoder_stage(i, rgb)
+            feat = self.encoder[i](pts, inputs.xyz[i], inputs.neighbors[i])
+            if i == 0:
+                skips.append(feat)
+            pts0 = max_pool_neighbors(feat, inputs.pool[i])
+            rgb, pts = enc_fuse[i](rgb0, pts0, inputs.r2p[i], inputs.p2r[i])
+            skips.append(pts)
+
+        for j in range(3):
+            rgb0 = self._rgb_decoder_stage(j, rgb)
+            up = nearest_interpolate(pts, inputs.up[3 - j])
+            pts0 = self.decoder[j](torch.cat([skips[-j - 2], up], dim=1))
+            rgb, pts = dec_fuse[j](rgb0, pts0, inputs.r2p[4 + j], inputs.p2r[4 + j])
+
+        rgb = self.psp.final_conv(self.psp.up3(rgb))  # (B, C, H, W)
+        up = nearest_interpolate(pts, inputs.up[0])
+        pts = self.decoder[3](torch.cat([skips[0], up], dim=1))  # (B, C, N)
+
+        c = rgb.shape[1]
+        rgb_at_pts = gather_neighbors(rgb.reshape(b, c, h * w), inputs.choose.unsqueeze(2)).squeeze(3)
+        dense = torch.cat([rgb_at_pts, pts], dim=1)
+
+        seg = self.heads["seg"](dense)
+        center = self.heads["center"](dense).transpose(1, 2)  # (B, N, 3)
+        kp = self.heads["keypoints"](dense).view(b, cfg.n_keypoints, 3, n).transpose(2, 3)
+        return dict(seg=seg, center_offset=center.contiguous(), keypoint_offset=kp.contiguous())
+
+
+# ---------------------------------------------------------------------- reporting
+COMPONENTS = ("resnet", "psp", "randla_encoder", "randla_decoder", "fusion", "heads")
+_PREFIX = {"resnet": ("resnet.",), "psp": ("psp.",),
+           "randla_encoder": ("point_stem.", "encoder."), "randla_decoder": ("decoder.",),
+           "fusion": ("fusion.",), "heads": ("heads.",)}
+
+
+def parameter_counts(model: FFB6D) -> dict:
+    """Trainable parameters per component: resnet, psp (pyramid pooling, up-sampling stages and
+    1x1 convs), randla_encoder (stem + 4 dilated residual stages), randla_decoder, fusion,
+    heads, and total."""
+    counts = dict.fromkeys(COMPONENTS, 0)
+    total = 0
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        total += p.numel()
+        for comp, prefixes in _PREFIX.items():
+            if name.startswith(prefixes):
+                counts[comp] += p.numel()
+                break
+        else:
+            raise RuntimeError(f"parameter {name} belongs to no component")
+    counts["total"] = total
+    return counts
+
+
+def describe(config: FFB6DConfig) -> str:
+    """A table of the per-component parameter counts of ``FFB6D(config)`` and its stages."""
+    model = FFB6D(config)
+    counts = parameter_counts(model)
+    total = counts["total"]
+    lines = [f"FFB6D  classes={config.n_classes} keypoints={config.n_keypoints} "
+             f"points={config.n_points} image={config.image_size[0]}x{config.image_size[1]}",
+             f"{'component':<16}{'parameters':>14}{'share':>9}"]
+    for comp in COMPONENTS:
+        lines.append(f"{comp:<16}{counts[comp]:>14,}{100 * counts[comp] / max(total, 1):>8.1f}%")
+    lines.append(f"{'total':<16}{total:>14,}")
+    if config.replace(n_classes=22, n_keypoints=8) == FFB6DConfig.ycb():
+        ref = FFB6DConfig.ycb()
+        ycb_total = total if config == ref else parameter_counts(FFB6D(ref))["total"]
+        lines.append(f"(YCB configuration {ycb_total:,} vs official {OFFICIAL_YCB_PARAMETERS:,}: "
+                     f"{100 * (ycb_total - OFFICIAL_YCB_PARAMETERS) / OFFICIAL_YCB_PARAMETERS:+.3f} %)")
+    h, w = config.image_size
+    n = config.point_counts()
+    lines.append("fusion stages (CNN map, points, directions):")
+    for s, st in enumerate(config.fusion_stages(h, w)):
+        hs, ws = st["map_size"]
+        dirs = "+".join(d for d in ("r2p", "p2r") if st[d]) or "off"
+        size = f"{hs}x{ws}"
+        pts = f"N_{st['point_level']}={n[st['point_level']]}"
+        lines.append(f"  {s} {st['name']:<14} {size:<9} {pts:<9} {dirs}")
+    return "\n".join(lines)

@@ -1,0 +1,234 @@
+"""The input contract of the FFB6D network (``kpgen.model.ffb6d.FFB6D.forward``).
+
+The input pipeline (``kpgen.datasets.ffb6d_input``) produces exactly :class:`FFB6DInputs`;
+:func:`random_inputs` builds valid random inputs with brute-force KNN in torch, for tests and
+benchmarks. Notation: B batch, H x W image (multiples of 8), N points, four encoder stages with
+random sub-sampling by ``config.sub_sampling`` (4): N_0 = N, N_{i+1} = N_i // 4 (i = 0..3), so
+five point levels N_0..N_4 (12288, 3072, 768, 192, 48 for the full configuration).
+
+Point levels (sub-sampling is chosen by the pipeline): the level-(i+1) points are the first
+N_{i+1} points of level i after a seeded random shuffle of level i (the shuffle order is the
+level's point order). ``xyz[0] = points[..., :3]``.
+
+Fusion stages, s = 0..6 (``FFB6DConfig.fusion_stages`` returns the same table). Each pairs a
+CNN feature map of size H_s x W_s = H/S x W/S with the points of one level:
+
+    s  stage          CNN map (stride S)       points
+    0  encoder 0      ResNet layer1,   S=4     level 1 (N_1)
+    1  encoder 1      ResNet layer2,   S=8     level 2 (N_2)
+    2  encoder 2      ResNet layer3+4, S=8     level 3 (N_3)
+    3  encoder 3      PSP pooling,     S=8     level 4 (N_4)
+    4  decoder 0      up_1,            S=4     level 3 (N_3)
+    5  decoder 1      up_2,            S=2     level 2 (N_2)
+    6  decoder 2      1x1 conv,        S=2     level 1 (N_1)
+
+(480 x 640: 120x160, 60x80, 60x80, 60x80, 120x160, 240x320, 240x320.) The XYZ map of a stage is
+the full-resolution camera-frame XYZ map (back-projected depth, metres) resized to H_s x W_s with
+nearest interpolation, i.e. ``xyz_map[::S, ::S]`` (pixel (v, u) of the stage map is full-image
+pixel (S*v, S*u)); pixels without depth keep xyz = 0 (as the official pipeline). Pixel indices
+into a stage map are flat: v * W_s + u.
+
+All index tensors are int64 and 0-based. KNN is by Euclidean distance in 3D, nearest first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+
+from .config import FFB6DConfig
+
+N_FUSION_STAGES = 7
+FUSION_STRIDES = (4, 8, 8, 8, 4, 2, 2)
+FUSION_POINT_LEVELS = (1, 2, 3, 4, 3, 2, 1)
+
+
+@dataclass
+class FFB6DInputs:
+    """One batch for ``FFB6D.forward``; shapes for batch B, image H x W, levels N_0..N_4.
+
+    rgb: float32 (B, 3, H, W), RGB in [0, 1] (the model applies the ImageNet normalisation).
+    points: float32 (B, N, 9): xyz (m, camera frame), rgb in [0, 1], unit normal (camera frame).
+    choose: int64 (B, N): flat pixel index v * W + u of each point in the full image.
+    xyz: 5 float32 tensors, xyz[i] (B, N_i, 3), the level-i points (xyz[0] = points[..., :3];
+        xyz[i+1] = xyz[i][first N_{i+1} after the pipeline's seeded shuffle]). The network reads
+        xyz[0..3]; xyz[4] is kept for the fusion indices of encoder stage 3.
+    neighbors: 4 int64 tensors, neighbors[i] (B, N_i, K): K nearest level-i points of each
+        level-i point, itself included (first). K = config.k_neighbors (16).
+    pool: 4 int64 tensors, pool[i] (B, N_{i+1}, K): K nearest level-i points of each
+        level-(i+1) point (the encoder max-pools stage i's features over them).
+    up: 4 int64 tensors, up[i] (B, N_i, 1): the nearest level-(i+1) point of each level-i point
+        (decoder nearest up-sampling).
+    r2p: 7 int64 tensors (fusion stages above), r2p[s] (B, N_l, R): the R nearest pixels of the
+        stage-s XYZ map (flat index into H_s x W_s) of each point of the stage's level l, by 3D
+        distance. R = config.r2p_neighbors (16). ``None`` allowed where that stage's
+        pixel-to-point fusion is switched off.
+    p2r: 7 int64 tensors, p2r[s] (B, H_s * W_s, 1): the nearest level-l point of each pixel of
+        the stage-s XYZ map. ``None`` allowed where point-to-pixel fusion is switched off.
+    """
+
+    rgb: torch.Tensor
+    points: torch.Tensor
+    choose: torch.Tensor
+    xyz: list
+    neighbors: list
+    pool: list
+    up: list
+    r2p: list
+    p2r: list
+
+    @property
+    def batch_size(self) -> int:
+        return self.rgb.shape[0]
+
+    @classmethod
+    def from_batch(cls, batch: dict) -> "FFB6DInputs":
+        """The network's view of a batch from ``kpgen.datasets.ffb6d_input.collate`` (made with
+        `pipeline_config`): its encoder and decoder fusion indices, in stage order."""
+        return cls(rgb=batch["rgb"], points=batch["points"], choose=batch["choose"], xyz=batch["xyz"],
+                   neighbors=batch["neighbors"], pool=batch["pool"], up=batch["up"],
+                   r2p=batch["r2p_enc"] + batch["r2p_dec"], p2r=batch["p2r_enc"] + batch["p2r_dec"])
+
+    def to(self, device, non_blocking: bool = False) -> "FFB6DInputs":
+        """A copy with every tensor moved to ``device``."""
+        def move(x):
+            if isinstance(x, list):
+                return [move(v) for v in x]
+            return None if x is None else x.to(device, non_blocking=non_blocking)
+        return FFB6DInputs(**{f.name: move(getattr(self, f.name)) for f in dataclasses.fields(self)})
+
+    def point_counts(self) -> list[int]:
+        return [x.shape[1] for x in self.xyz]
+
+    def validate(self, config: FFB6DConfig, check_ranges: bool = False) -> None:
+        """Raise ``ValueError`` on any shape (and, with ``check_ranges``, index) violation."""
+        b, c, h, w = self.rgb.shape
+        if c != 3 or h % 8 or w % 8:
+            raise ValueError(f"rgb must be (B, 3, H, W) with H, W multiples of 8, got "
+                             f"{tuple(self.rgb.shape)}")
+        n = self.points.shape[1]
+        counts = config.point_counts(n)
+
+        def need(name, t, shape, hi=None):
+            if t is None:
+                raise ValueError(f"{name} is None but the configuration needs it")
+            if tuple(t.shape) != tuple(shape):
+                raise ValueError(f"{name} has shape {tuple(t.shape)}, expected {tuple(shape)}")
+            if check_ranges and hi is not None and t.numel():
+                lo_v, hi_v = int(t.min()), int(t.max())
+                if lo_v < 0 or hi_v >= hi:
+                    raise ValueError(f"{name} holds indices in [{lo_v}, {hi_v}], valid [0, {hi})")
+
+        need("points", self.points, (b, n, config.in_channels))
+        need("choose", self.choose, (b, n), h * w)
+        for name, lst, length in (("xyz", self.xyz, 5), ("neighbors", self.neighbors, 4),
+                                  ("pool", self.pool, 4), ("up", self.up, 4),
+                                  ("r2p", self.r2p, 7), ("p2r", self.p2r, 7)):
+            if len(lst) != length:
+                raise ValueError(f"{name} needs {length} tensors, got {len(lst)}")
+        k = config.k_neighbors
+        for i in range(5):
+            need(f"xyz[{i}]", self.xyz[i], (b, counts[i], 3))
+        for i in range(4):
+            need(f"neighbors[{i}]", self.neighbors[i], (b, counts[i], k), counts[i])
+            need(f"pool[{i}]", self.pool[i], (b, counts[i + 1], k), counts[i])
+            need(f"up[{i}]", self.up[i], (b, counts[i], 1), counts[i + 1])
+        for s, st in enumerate(config.fusion_stages(h, w)):
+            hs, ws = st["map_size"]
+            nl = counts[st["point_level"]]
+            if st["r2p"]:
+                need(f"r2p[{s}]", self.r2p[s], (b, nl, config.r2p_neighbors), hs * ws)
+            if st["p2r"]:
+                need(f"p2r[{s}]", self.p2r[s], (b, hs * ws, 1), nl)
+
+
+def pipeline_config(config: FFB6DConfig, **overrides):
+    """The `kpgen.datasets.ffb6d_input.InputConfig` whose indices this network reads."""
+    from kpgen.datasets.ffb6d_input import InputConfig
+
+    stages = config.fusion_stages()
+    pairs = [(st["stride"], st["point_level"]) for st in stages]
+    return InputConfig(n_points=config.n_points, n_stages=4, sub_sampling=config.sub_sampling,
+                       knn=config.k_neighbors, enc_fusions=tuple(pairs[:4]), dec_fusions=tuple(pairs[4:]),
+                       **overrides)
+
+
+def knn(query: torch.Tensor, ref: torch.Tensor, k: int, max_elements: int = 1 << 24) -> torch.Tensor:
+    """Brute-force KNN: (B, M, 3) queries, (B, R, 3) references -> (B, M, k) int64, nearest
+    first. Works in chunks of queries so that no distance block exceeds ``max_elements``."""
+    if k > ref.shape[1]:
+        raise ValueError(f"knn: k={k} neighbours requested among only {ref.shape[1]} points")
+    b, m, _ = query.shape
+    step = max(1, max_elements // max(1, ref.shape[1] * b))
+    out = []
+    for lo in range(0, m, step):
+        d = torch.cdist(query[:, lo:lo + step], ref, compute_mode="donot_use_mm_for_euclid_dist")
+        out.append(d.topk(k, dim=2, largest=False, sorted=True).indices)
+    return torch.cat(out, dim=1)
+
+
+def random_inputs(config: FFB6DConfig, batch: int = 1, height: int | None = None,
+                  width: int | None = None, n_points: int | None = None,
+                  generator: torch.Generator | int | None = None) -> FFB6DInputs:
+    """Valid random inputs: a random smooth depth surface seen by a pinhole camera, N distinct
+    random pixels on it as points (random colours and unit normals), a shuffled sub-sampling
+    pyramid and every KNN index by brute force (``knn``). Same generator seed, same tensors.
+    """
+    h, w = config.image_size if height is None else (height, width)
+    n = config.n_points if n_points is None else n_points
+    if isinstance(generator, int) or generator is None:
+        generator = torch.Generator().manual_seed(0 if generator is None else generator)
+    if n > h * w:
+        raise ValueError(f"random_inputs: {n} points need at least as many pixels, image {h}x{w}")
+    counts = config.point_counts(n)
+    if counts[3] < config.k_neighbors:
+        raise ValueError(f"random_inputs: N={n} leaves {counts[3]} level-3 points, fewer than "
+                         f"k_neighbors={config.k_neighbors}")
+    g = generator
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=g)
+
+    # depth: tilted plane + a few Gaussian bumps, 0.5 .. 1.5 m
+    vv, uu = torch.meshgrid(torch.arange(h, dtype=torch.float32),
+                            torch.arange(w, dtype=torch.float32), indexing="ij")
+    depth = 0.8 + 0.3 * rand(batch, 1, 1) * vv / h + 0.2 * rand(batch, 1, 1) * uu / w
+    for _ in range(3):
+        cu, cv, amp = rand(batch, 1, 1) * w, rand(batch, 1, 1) * h, 0.3 * (rand(batch, 1, 1) - 0.5)
+        depth = depth + amp * torch.exp(-((uu - cu) ** 2 + (vv - cv) ** 2) / (0.02 * h * w))
+    f = 1.1 * w
+    xyz_map = torch.stack([(uu - w / 2) / f * depth, (vv - h / 2) / f * depth, depth], dim=-1)
+    xyz_flat = xyz_map.reshape(batch, h * w, 3)
+
+    rgb = rand(batch, 3, h, w)
+    choose = torch.stack([torch.randperm(h * w, generator=g)[:n] for _ in range(batch)])
+    pts_xyz = torch.gather(xyz_flat, 1, choose.unsqueeze(-1).expand(batch, n, 3))
+    pts_rgb = torch.gather(rgb.reshape(batch, 3, h * w), 2,
+                           choose.unsqueeze(1).expand(batch, 3, n)).transpose(1, 2)
+    normal = torch.randn(batch, n, 3, generator=g)
+    normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    points = torch.cat([pts_xyz, pts_rgb, normal], dim=-1).contiguous()
+
+    k = config.k_neighbors
+    xyz = [pts_xyz.contiguous()]
+    neighbors, pool, up = [], [], []
+    for i in range(4):
+        cur = xyz[i]
+        perm = torch.stack([torch.randperm(cur.shape[1], generator=g) for _ in range(batch)])
+        sub = torch.gather(cur, 1, perm[:, :counts[i + 1], None].expand(batch, counts[i + 1], 3))
+        xyz.append(sub.contiguous())
+        neighbors.append(knn(cur, cur, k))
+        pool.append(knn(sub, cur, k))
+        up.append(knn(cur, sub, 1))
+
+    r2p, p2r = [], []
+    for st in config.fusion_stages(h, w):
+        s = st["stride"]
+        stage_map = xyz_map[:, ::s, ::s].reshape(batch, -1, 3).contiguous()
+        pts = xyz[st["point_level"]]
+        r2p.append(knn(pts, stage_map, config.r2p_neighbors))
+        p2r.append(knn(stage_map, pts, 1))
+    return FFB6DInputs(rgb=rgb, points=points, choose=choose, xyz=xyz, neighbors=neighbors,
+                       pool=pool, up=up, r2p=r2p, p2r=p2r)

@@ -1,0 +1,120 @@
+"""`kpgen train` with the tiny network: the loss falls, resume is bit-exact, torchrun DDP works."""
+
+import hashlib
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from kpgen.datasets.generate import Job, generate
+from kpgen.datasets.synth import settings_from_dict
+from kpgen.errors import InputError
+from kpgen.examples import write_examples
+from kpgen.model.checkpoint import load_checkpoint
+from kpgen.model.train import TrainConfig, train
+from kpgen.render.sift_fps import JobSettings, run_and_write
+
+TINY_CAMERA = [133.3, 133.4, 39.5, 31.5, 80, 64]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory, renderer):
+    """Train and validation datasets of the two built-in examples at 80x64 pixels."""
+    root = tmp_path_factory.mktemp("tiny")
+    library = root / "library"
+    for mesh in write_examples(library):
+        assert run_and_write(mesh, JobSettings(views=16, holdout_views=4), None, library, False,
+                             renderer=renderer).error is None
+    settings = settings_from_dict({"intrinsics": TINY_CAMERA, "objects_per_scene": [2, 3],
+                                   "camera_distance": [0.5, 0.9]})
+    folders = []
+    for name, count, seed in (("train", 8, 1), ("val", 2, 2)):
+        out = root / name
+        out.mkdir()
+        generate(Job(library=library, out=out, num_scenes=count, settings=settings, seed=seed, shard_size=4))
+        folders.append(out)
+    return folders
+
+
+def quick(**changes) -> TrainConfig:
+    base = dict(preset="tiny", batch_size=2, workers=0, augment=False, validate_every=1000,
+                checkpoint_every=1000, cycle_steps=50)
+    return TrainConfig(**{**base, **changes})
+
+
+def digest(state_dict) -> str:
+    h = hashlib.sha256()
+    for key in sorted(state_dict):
+        h.update(key.encode())
+        h.update(state_dict[key].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def test_a_few_steps_of_the_tiny_network_lower_the_loss(tiny_data, tmp_path):
+    train_dir, val_dir = tiny_data
+    # Ten passes over the same two samples: the network must fit them.
+    result = train([val_dir], val_dir, tmp_path / "run", quick(max_steps=40, lr_min=1e-3, lr_max=3e-3),
+                   progress=False)
+    import json
+
+    losses = [json.loads(line)["total"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+              if json.loads(line)["split"] == "train"]
+    assert len(losses) == 40
+    assert sum(losses[-5:]) / 5 < 0.7 * sum(losses[:5]) / 5
+    assert result["step"] == 40 and (tmp_path / "run" / "last.pt").is_file()
+
+
+def test_resume_continues_bit_exactly(tiny_data, tmp_path):
+    train_dir, val_dir = tiny_data
+    straight = train([train_dir], val_dir, tmp_path / "a", quick(max_steps=6, checkpoint_every=3), progress=False)
+    train([train_dir], val_dir, tmp_path / "b", quick(max_steps=3), progress=False)
+    resumed = train([train_dir], val_dir, tmp_path / "b", quick(max_steps=6), resume=True, progress=False)
+    assert resumed["step"] == 6
+    assert digest(resumed["model"].state_dict()) == digest(straight["model"].state_dict())
+    a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
+    assert digest(a["model"]) == digest(b["model"])
+    assert a["optimizer"]["state"][0]["exp_avg"].equal(b["optimizer"]["state"][0]["exp_avg"])
+
+
+def test_checkpoints_are_checked_on_load(tiny_data, tmp_path):
+    train_dir, val_dir = tiny_data
+    train([train_dir], val_dir, tmp_path / "run", quick(max_steps=1), progress=False)
+    checkpoint = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert checkpoint["step"] == 1 and checkpoint["objects"][0]["name"] in ("box", "can")
+    bad = tmp_path / "bad.pt"
+    torch.save({"weights": torch.zeros(3)}, bad)
+    with pytest.raises(InputError, match="not a kpgen FFB6D checkpoint"):
+        load_checkpoint(bad)
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "kpgen-ffb6d-checkpoint", "payload": Path("x")}, evil)  # a pickled object
+    with pytest.raises(InputError, match="cannot read checkpoint"):
+        load_checkpoint(evil)
+    with pytest.raises(InputError, match="another network configuration"):
+        train([train_dir], val_dir, tmp_path / "run", quick(max_steps=2, preset="linemod"), resume=True,
+              progress=False)
+
+
+def test_torchrun_with_two_cpu_processes_keeps_the_replicas_equal(tiny_data, tmp_path):
+    train_dir, val_dir = tiny_data
+    script = tmp_path / "ddp.py"
+    script.write_text(textwrap.dedent(f"""
+        import hashlib, os, sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_train import digest, quick
+        from kpgen.model.train import train
+        result = train([{str(train_dir)!r}], {str(val_dir)!r}, {str(tmp_path / "run")!r},
+                       quick(max_steps=3), progress=False)
+        rank = os.environ["RANK"]
+        open({str(tmp_path)!r} + f"/rank{{rank}}.txt", "w").write(digest(result["model"].state_dict()))
+    """))
+    torchrun = Path(sys.executable).parent / "torchrun"
+    done = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", str(script)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    first, second = (tmp_path / "rank0.txt").read_text(), (tmp_path / "rank1.txt").read_text()
+    assert first == second
+    single = train([train_dir], val_dir, tmp_path / "single", quick(max_steps=3), progress=False)
+    assert digest(single["model"].state_dict()) != first  # two ranks really saw other batches
