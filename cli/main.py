@@ -165,7 +165,7 @@ def examples_command(out_dir, seed):
 
 def _register_subcommands():
     """Command groups that live in their own modules."""
-    from kpgen.cli.model import model_info_command, train_command
+    from kpgen.cli.model import eval_command, model_info_command, predict_command, train_command
     from kpgen.cli.scenes import fill_depth_command, scenes
     from kpgen.cli.shards import shards
 
@@ -174,6 +174,8 @@ def _register_subcommands():
     main.add_command(fill_depth_command)
     main.add_command(model_info_command)
     main.add_command(train_command)
+    main.add_command(eval_command)
+    main.add_command(predict_command)
 
 
 _register_subcommands()

@@ -37,3 +37,52 @@ def train_command(data, val, out_dir, config, resume, backbone_weights):
     figures = train(list(data), val, out_dir, settings, resume=resume, backbone_weights=backbone_weights)
     click.echo(f"{out_dir}: step {figures['step']}, loss {figures.get('total', float('nan')):.4f}; "
                f"checkpoints last.pt and best.pt")
+
+
+@click.command("eval")
+@click.option("--checkpoint", type=click.Path(path_type=Path), help="A kpgen train checkpoint.")
+@click.option("--poses", type=click.Path(path_type=Path), help="A BOP results CSV from any method.")
+@click.option("--data", required=True, type=click.Path(path_type=Path), help="Dataset folder.")
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
+@click.option("--icp", is_flag=True, help="Refine each pose with point-to-plane ICP.")
+def eval_command(checkpoint, poses, data, out_dir, icp):
+    """ADD-S / ADD(S) AUC and ADD-0.1d per object, plots, per-frame poses and a BOP CSV."""
+    import sys
+
+    from tqdm import tqdm
+
+    from kpgen.errors import InputError
+    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.model.evaluate import evaluate_checkpoint, evaluate_csv
+
+    if (checkpoint is None) == (poses is None):
+        raise InputError("give exactly one of --checkpoint and --poses")
+    prepare_output_dir(out_dir)
+    if checkpoint:
+        with tqdm(unit="frame", file=sys.stderr) as bar:
+            summary = evaluate_checkpoint(checkpoint, data, out_dir, icp=icp, progress=bar.update)
+    else:
+        summary = evaluate_csv(poses, data, out_dir)
+    for note in summary.get("notes", []):
+        click.echo(f"kpgen: {note}", err=True)
+    click.echo((out_dir / "table.txt").read_text(), nl=False)
+
+
+@click.command("predict")
+@click.option("--checkpoint", required=True, type=click.Path(path_type=Path))
+@click.option("--rgb", "rgb_path", required=True, type=click.Path(path_type=Path))
+@click.option("--depth", "depth_path", required=True, type=click.Path(path_type=Path), help="uint16 PNG.")
+@click.option("--K", "K", required=True, help="Intrinsics fx,fy,cx,cy (pixels).")
+@click.option("--depth-scale", default=1.0, show_default=True, type=float, help="Millimetres per depth unit.")
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
+def predict_command(checkpoint, rgb_path, depth_path, K, depth_scale, out_dir):
+    """Poses of one RGB-D frame as JSON, and an overlay PNG of outlines and keypoints."""
+    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.model.predict import parse_K, predict
+
+    camera = parse_K(K)
+    prepare_output_dir(out_dir)
+    poses = predict(checkpoint, rgb_path, depth_path, camera, out_dir, depth_scale)
+    click.echo(f"{out_dir}: {len(poses)} objects found" + "".join(
+        f"\n  {p['name']}: t = ({p['t'][0]:.3f}, {p['t'][1]:.3f}, {p['t'][2]:.3f}) m, score {p['score']:.2f}"
+        for p in poses))

@@ -252,6 +252,18 @@ def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool 
     return {"step": state["step"], **figures, "model": _unwrap(model)}
 
 
+def network_from_checkpoint(ck: dict):
+    """(FFB6D with the checkpoint's weights, its FFB6DConfig)."""
+    from kpgen.model.ffb6d import FFB6D
+
+    names = {f.name for f in fields(FFB6DConfig) if f.init}
+    config = FFB6DConfig(**{k: tuple(v) if isinstance(v, list) else v
+                            for k, v in ck["network"].items() if k in names})
+    net = FFB6D(config)
+    net.load_state_dict(ck["model"])
+    return net, config
+
+
 def check_compatible(ck: dict, net_config: FFB6DConfig, objects: list, path):
     if ck["network"] != asdict(net_config):
         raise InputError("checkpoint was made for another network configuration", path)
