@@ -223,7 +223,12 @@ def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool 
             loader = _loader(train_set, order[done_in_epoch * config.batch_size:], config)
             model.train()
             for batch in loader:
-                figures = train_step(model, batch, optimizer, scheduler, scaler, weights, ctx, amp)
+                try:
+                    figures = train_step(model, batch, optimizer, scheduler, scaler, weights, ctx, amp)
+                except NonFiniteLoss:
+                    raise NonFiniteLoss(f"the training loss is not finite at step {state['step'] + 1} (lower "
+                                        f"lr_max?); stopped, {out_dir / 'last.pt'} holds the last good state "
+                                        f"(step {_saved_step(out_dir)})") from None
                 state["step"] += 1
                 bar.update(1)
                 bar.set_postfix(loss=f"{figures['total']:.4f}")
@@ -271,6 +276,11 @@ def check_compatible(ck: dict, net_config: FFB6DConfig, objects: list, path):
         raise InputError("checkpoint was trained for another object library", path)
 
 
+def _saved_step(out_dir: Path):
+    path = out_dir / "last.pt"
+    return load_checkpoint(path)["step"] if path.is_file() else "none yet"
+
+
 def _unwrap(model):
     return model.module if hasattr(model, "module") else model
 
@@ -303,7 +313,7 @@ def train_step(model, batch, optimizer, scheduler, scaler, weights, ctx, amp) ->
     batch, outputs = _forward(model, batch, ctx.device, amp)
     losses = ffb6d_loss(outputs, batch["labels"], batch["keypoint_offset"], batch["center_offset"], weights)
     if not torch.isfinite(losses["total"]):
-        raise NonFiniteLoss("the training loss is not finite (lower lr_max?); the last good checkpoint is kept")
+        raise NonFiniteLoss("the training loss is not finite")
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(losses["total"]).backward()
     scaler.step(optimizer)

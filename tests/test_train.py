@@ -118,3 +118,18 @@ def test_torchrun_with_two_cpu_processes_keeps_the_replicas_equal(tiny_data, tmp
     assert first == second
     single = train([train_dir], val_dir, tmp_path / "single", quick(max_steps=3), progress=False)
     assert digest(single["model"].state_dict()) != first  # two ranks really saw other batches
+
+
+def test_a_diverging_run_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(tiny_data, tmp_path):
+    import re
+
+    from kpgen.errors import KpgenError
+
+    train_dir, val_dir = tiny_data
+    with pytest.raises(KpgenError, match="not finite at step") as caught:
+        # An absurd learning rate blows the weights up within a few steps.
+        train([train_dir], val_dir, tmp_path / "run", quick(max_steps=40, lr_min=1e15, lr_max=1e15,
+                                                             checkpoint_every=1), progress=False)
+    failed, kept = (int(v) for v in re.search(r"at step (\d+).*\(step (\d+)\)", str(caught.value)).groups())
+    assert kept == failed - 1 >= 1
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == kept

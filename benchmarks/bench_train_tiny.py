@@ -1,0 +1,144 @@
+"""Proof that the bundled FFB6D learns: train the tiny network on this CPU, evaluate held out.
+
+1. A library of two shared meshes (LM-O ape and duck), keypoints by SIFT-FPS.
+2. Synthetic scenes at 160x128 (YCB-Video's focal length): ``--train-scenes`` for training,
+   ``--test-scenes`` held out (another seed).
+3. The tiny configuration trained for ``--minutes`` of wall time.
+4. ADD-S AUC and ADD(S) AUC on the held-out scenes for: the trained network, the oracle
+   (ground-truth labels and offsets through the same voting and fitting), and a constant
+   prediction (each object's mean training pose, whatever the image).
+
+    python benchmarks/bench_train_tiny.py [--minutes 10]
+"""
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+ASSETS = ROOT.parent / "shared" / "assets" / "bop_lmo_mini" / "models"
+MESHES = {"ape": ASSETS / "obj_000001.ply", "duck": ASSETS / "obj_000009.ply"}
+CAMERA = [266.7, 266.9, 79.5, 63.5, 160, 128]  # YCB-Video's focal length, a 160x128 crop
+SCENES = {"intrinsics": CAMERA, "objects_per_scene": [1, 2], "camera_distance": [0.55, 0.9],
+          "distractors": [0, 1], "occlusion": 0.2}
+
+
+def make_data(root: Path, train_scenes: int, test_scenes: int, workers: int):
+    from kpgen.datasets.generate import Job, generate
+    from kpgen.datasets.synth import settings_from_dict
+
+    library = root / "library"
+    library.mkdir()
+    for name, path in MESHES.items():
+        shutil.copy(path, library / f"{name}.ply")
+    settings = settings_from_dict(SCENES)
+    folders = {}
+    for split, count, seed in (("train", train_scenes, 1), ("val", 16, 2), ("test", test_scenes, 3)):
+        out = root / split
+        out.mkdir(exist_ok=True)
+        generate(Job(library=library, out=out, num_scenes=count, settings=settings, seed=seed,
+                     shard_size=250, workers=workers))
+        if split == "train":  # the keypoints computed for train serve the others
+            shutil.copytree(out / "keypoints", root / "val" / "keypoints", dirs_exist_ok=True)
+            shutil.copytree(out / "keypoints", root / "test" / "keypoints", dirs_exist_ok=True)
+        folders[split] = out
+    return folders
+
+
+def oracle_auc(test: Path) -> dict:
+    from kpgen.datasets.ffb6d_input import FFB6DDataset
+    from kpgen.datasets.shards import Dataset
+    from kpgen.model import metrics
+    from kpgen.model.config import FFB6DConfig
+    from kpgen.model.estimate import estimate_poses, oracle_outputs
+    from kpgen.model.evaluate import frame_ids, object_models, score_frame
+    from kpgen.model.inputs import pipeline_config
+
+    dataset = Dataset(test)
+    models = object_models(dataset.objects)
+    table = {i: (m["keypoints"], m["center"]) for i, m in models.items()}
+    inputs = FFB6DDataset([test], pipeline_config(FFB6DConfig.tiny(n_points=2048)), augment=None)
+    records = []
+    for index, frame in enumerate(frame_ids(dataset)):
+        item = inputs[index]
+        outputs = oracle_outputs(item["labels"], item["keypoint_offset"], item["center_offset"], 3)
+        estimates = [{"obj_id": e.obj_id, "R": e.R, "t": e.t, "voted": e.voted}
+                     for e in estimate_poses(item["points"][:, :3], *outputs, table, min_points=10)]
+        records += score_frame(frame, dataset[index], estimates, models)
+    return metrics.per_object_table(records)["all"]
+
+
+def constant_auc(train: Path, test: Path, out: Path) -> dict:
+    """Each object's mean training pose (chordal mean rotation, mean translation) for every frame."""
+    from kpgen.datasets.shards import Dataset
+    from kpgen.model import metrics
+    from kpgen.model.evaluate import evaluate_csv, frame_ids
+
+    poses = {}
+    data = Dataset(train)
+    for i in range(len(data)):
+        sample = data[i]
+        for obj, pose in zip(sample.obj_id, sample.pose):
+            poses.setdefault(int(obj), []).append(pose.astype(np.float64))
+    mean = {o: (Rotation.from_matrix([p[:, :3] for p in ps]).mean().as_matrix(), np.mean([p[:, 3] for p in ps], 0))
+            for o, ps in poses.items()}
+    test_set = Dataset(test)
+    rows = [{"scene_id": s, "im_id": i, "obj_id": o, "score": 1.0, "R": mean[o][0], "t": mean[o][1], "time": 0.0}
+            for index, (s, i) in enumerate(frame_ids(test_set)) for o in set(test_set[index].obj_id.tolist())]
+    metrics.write_bop_csv(out / "constant.csv", rows)
+    return evaluate_csv(out / "constant.csv", test, out / "constant")["all"]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--train-scenes", type=int, default=600)
+    parser.add_argument("--test-scenes", type=int, default=60)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--keep", type=Path, help="keep the data and run in this folder")
+    args = parser.parse_args()
+    if not all(p.exists() for p in MESHES.values()):
+        sys.exit(f"bench_train_tiny: shared meshes missing under {ASSETS}")
+    from kpgen.model.evaluate import evaluate_checkpoint
+    from kpgen.model.train import TrainConfig, train
+
+    root = args.keep or Path(tempfile.mkdtemp())
+    root.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    folders = make_data(root, args.train_scenes, args.test_scenes, args.workers)
+    data_s = time.perf_counter() - start
+
+    # Steps fitting the budget: measured on a first short run, then the real one.
+    config = dict(preset="tiny", n_points=2048, batch_size=8, workers=args.workers, lr_min=1e-4, lr_max=2e-3,
+                  augment=True, checkpoint_every=200, validate_every=200)
+    probe = time.perf_counter()
+    train([folders["train"]], folders["val"], root / "probe", TrainConfig(**config, max_steps=10), progress=False)
+    per_step = (time.perf_counter() - probe) / 10
+    steps = max(20, int(args.minutes * 60 / per_step))
+    config.update(cycle_steps=max(10, steps // 2), validate_every=max(10, steps // 5),
+                  checkpoint_every=max(10, steps // 5))
+    begin = time.perf_counter()
+    train([folders["train"]], folders["val"], root / "run", TrainConfig(**config, max_steps=steps), progress=False)
+    train_s = time.perf_counter() - begin
+
+    trained = evaluate_checkpoint(root / "run" / "best.pt", folders["test"], root / "eval")["all"]
+    oracle = oracle_auc(folders["test"])
+    constant = constant_auc(folders["train"], folders["test"], root)
+    print(f"data: {args.train_scenes} train / {args.test_scenes} test scenes in {data_s:.0f} s")
+    print(f"training: {steps} steps of batch {config['batch_size']} in {train_s / 60:.1f} min on this CPU")
+    print(f"{'held out':<12} {'ADD-S AUC':>10} {'ADD(S) AUC':>11} {'ADD-S<2cm':>10}")
+    for name, row in (("trained", trained), ("oracle", oracle), ("constant", constant)):
+        print(f"{name:<12} {row['adds_auc']:>10.2f} {row['add_s_auc']:>11.2f} {row['adds_2cm']:>10.2f}")
+    print(json.dumps({"benchmark": "train_tiny", "steps": steps, "train_minutes": round(train_s / 60, 2),
+                      "trained": trained, "oracle": oracle, "constant": constant}, default=float))
+
+
+if __name__ == "__main__":
+    main()
