@@ -24,3 +24,26 @@ def write_box(folder, extents=(0.2, 0.2, 0.2), colored=True, name="box.ply"):
 
 def box_model(folder, extents=(0.2, 0.2, 0.2)):
     return load_model(write_box(folder, extents), units="m")
+
+
+def example_library(folder, renderer):
+    """The built-in examples written to ``folder`` with their SIFT-FPS keypoint files (quick
+    settings); the folder, usable as an object library."""
+    from kpgen.examples import write_examples
+    from kpgen.render.sift_fps import JobSettings, run_and_write
+
+    for mesh in write_examples(folder):
+        outcome = run_and_write(mesh, JobSettings(views=16, holdout_views=4), None, folder, False, renderer=renderer)
+        assert outcome.error is None, outcome.error
+    return folder
+
+
+def scene_dataset(out, library, count: int, seed: int, **settings):
+    """A synthetic dataset of ``count`` scenes (shards of 4) in ``out``; the folder."""
+    from kpgen.datasets.generate import Job, generate
+    from kpgen.datasets.synth import settings_from_dict
+
+    out.mkdir(parents=True, exist_ok=True)
+    generate(Job(library=library, out=out, num_scenes=count, settings=settings_from_dict(settings), seed=seed,
+                 shard_size=4))
+    return out

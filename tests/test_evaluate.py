@@ -9,17 +9,14 @@ import numpy as np
 import pytest
 
 from kpgen.datasets.ffb6d_input import FFB6DDataset
-from kpgen.datasets.generate import Job, generate
 from kpgen.datasets.shards import Dataset
-from kpgen.datasets.synth import settings_from_dict
-from kpgen.examples import write_examples
 from kpgen.model import metrics
 from kpgen.model.estimate import estimate_poses, oracle_outputs
 from kpgen.model.evaluate import evaluate_csv, frame_ids, object_models, score_frame
 from kpgen.model.inputs import pipeline_config
 from kpgen.model.config import FFB6DConfig
 from kpgen.model.train import TrainConfig, train
-from kpgen.render.sift_fps import JobSettings, run_and_write
+from meshes import example_library, scene_dataset
 
 CAMERA = [266.6, 266.8, 79.5, 63.5, 160, 128]
 
@@ -28,15 +25,9 @@ CAMERA = [266.6, 266.8, 79.5, 63.5, 160, 128]
 def scenes(tmp_path_factory, renderer):
     """Six 160x128 scenes of the two built-in examples, and a tiny network trained for 2 steps."""
     root = tmp_path_factory.mktemp("eval")
-    library = root / "library"
-    for mesh in write_examples(library):
-        assert run_and_write(mesh, JobSettings(views=16, holdout_views=4), None, library, False,
-                             renderer=renderer).error is None
-    data = root / "data"
-    data.mkdir()
-    settings = settings_from_dict({"intrinsics": CAMERA, "objects_per_scene": [2, 3], "camera_distance": [0.5, 0.8],
-                                   "distractors": [0, 0]})
-    generate(Job(library=library, out=data, num_scenes=6, settings=settings, seed=5, shard_size=3))
+    library = example_library(root / "library", renderer)
+    data = scene_dataset(root / "data", library, 6, seed=5, intrinsics=CAMERA, objects_per_scene=[2, 3],
+                         camera_distance=[0.5, 0.8], distractors=[0, 0])
     config = TrainConfig(preset="tiny", max_steps=2, batch_size=2, workers=0, augment=False)
     train([data], data, root / "run", config, progress=False)
     return data, root / "run" / "last.pt"

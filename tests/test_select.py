@@ -144,3 +144,18 @@ def test_info_prints_the_bop_models_info_entry():
     assert info["units"] == "mm"
     assert info["models_info"]["diameter"] == pytest.approx(102.09865663, abs=1e-3)
     assert info["faces"] == 11678 and info["vertex_colors"] and not info["textured"]
+
+
+def test_a_missing_gl_platform_names_the_packages_to_install(tmp_path):
+    import ctypes.util
+
+    if ctypes.util.find_library("OSMesa"):
+        pytest.skip("OSMesa is installed here, so --gl osmesa may work")
+    box = tmp_path / "box.glb"
+    from kpgen.examples import make_box
+
+    make_box(0).export(box)
+    result = kpgen("select", "--mesh", box, "--gl", "osmesa", *FAST, "--out", tmp_path / "out")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "libosmesa6" in result.stderr and "PyOpenGL>=3.1.7" in result.stderr
+    assert not any((tmp_path / "out").iterdir())

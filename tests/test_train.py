@@ -9,13 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from kpgen.datasets.generate import Job, generate
-from kpgen.datasets.synth import settings_from_dict
 from kpgen.errors import InputError
-from kpgen.examples import write_examples
 from kpgen.model.checkpoint import load_checkpoint
 from kpgen.model.train import TrainConfig, train
-from kpgen.render.sift_fps import JobSettings, run_and_write
+from meshes import example_library, scene_dataset
 
 TINY_CAMERA = [133.3, 133.4, 39.5, 31.5, 80, 64]
 
@@ -24,19 +21,10 @@ TINY_CAMERA = [133.3, 133.4, 39.5, 31.5, 80, 64]
 def tiny_data(tmp_path_factory, renderer):
     """Train and validation datasets of the two built-in examples at 80x64 pixels."""
     root = tmp_path_factory.mktemp("tiny")
-    library = root / "library"
-    for mesh in write_examples(library):
-        assert run_and_write(mesh, JobSettings(views=16, holdout_views=4), None, library, False,
-                             renderer=renderer).error is None
-    settings = settings_from_dict({"intrinsics": TINY_CAMERA, "objects_per_scene": [2, 3],
-                                   "camera_distance": [0.5, 0.9]})
-    folders = []
-    for name, count, seed in (("train", 8, 1), ("val", 2, 2)):
-        out = root / name
-        out.mkdir()
-        generate(Job(library=library, out=out, num_scenes=count, settings=settings, seed=seed, shard_size=4))
-        folders.append(out)
-    return folders
+    library = example_library(root / "library", renderer)
+    settings = {"intrinsics": TINY_CAMERA, "objects_per_scene": [2, 3], "camera_distance": [0.5, 0.9]}
+    return [scene_dataset(root / name, library, count, seed, **settings)
+            for name, count, seed in (("train", 8, 1), ("val", 2, 2))]
 
 
 def quick(**changes) -> TrainConfig:
