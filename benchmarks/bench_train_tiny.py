@@ -118,9 +118,10 @@ def main():
     # Steps fitting the budget: measured on a first short run, then the real one.
     config = dict(preset="tiny", n_points=2048, batch_size=8, workers=args.workers, lr_min=1e-4, lr_max=2e-3,
                   augment=True, checkpoint_every=200, validate_every=200)
-    probe = time.perf_counter()
-    train([folders["train"]], folders["val"], root / "probe", TrainConfig(**config, max_steps=10), progress=False)
-    per_step = (time.perf_counter() - probe) / 10
+    train([folders["train"]], folders["val"], root / "probe", TrainConfig(**config, max_steps=12), progress=False)
+    stamps = [json.loads(line)["time"] for line in (root / "probe" / "metrics.jsonl").read_text().splitlines()
+              if json.loads(line)["split"] == "train"]
+    per_step = float(np.median(np.diff(stamps)))
     steps = max(20, int(args.minutes * 60 / per_step))
     config.update(cycle_steps=max(10, steps // 2), validate_every=max(10, steps // 5),
                   checkpoint_every=max(10, steps // 5))

@@ -95,12 +95,18 @@ def network_estimates(checkpoint, dataset_dir, icp: bool = False, device=None, p
         with torch.no_grad():
             out = net(FFB6DInputs.from_batch(batch).to(device))
         estimates = estimate_poses(item["points"][:, :3], out["seg"][0].cpu(), out["center_offset"][0].cpu(),
-                                   out["keypoint_offset"][0].cpu(), table, refine=refine)
+                                   out["keypoint_offset"][0].cpu(), table, min_points=min_instance_points(config),
+                                   refine=refine)
         seconds = time.perf_counter() - start
         truth = np.concatenate([item["keypoints_cam"], item["center_cam"][:, None]], axis=1)
         if progress:
             progress(1)
         yield frame, dataset[index], [_as_dict(e) for e in estimates], truth, seconds
+
+
+def min_instance_points(config) -> int:
+    """Fewest points that make an instance: 30 of FFB6D's 12288, in proportion for fewer."""
+    return max(8, round(30 * config.n_points / 12288))
 
 
 def _as_dict(e) -> dict:
