@@ -49,7 +49,7 @@ def measure_one(path: Path, runs: int) -> dict:
     for _ in range(runs):
         start = time.perf_counter()
         for pose in poses:
-            renderer.render([(model, pose)], K, settings.image_size, settings.image_size)
+            renderer.render_colour([(model, pose)], K, settings.image_size, settings.image_size)
         render_only.append((time.perf_counter() - start) / len(poses))
     stages = {stage: statistics.median(r.timings.get(stage, 0.0) for r in results)
               for stage in results[0].timings}

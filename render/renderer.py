@@ -126,6 +126,16 @@ class Renderer:
             rgb = shade(rgb, depth, K, lights, ambient)
         return RenderResult(rgb, depth, instance)
 
+    def render_colour(self, instances, K: np.ndarray, width: int, height: int, background=(0, 0, 0)):
+        """Only the unlit colour pass: ``(rgb (H,W,3) uint8, depth (H,W) float32 m)``. Its depth
+        is one of the four multisamples: ``depth > 0`` misses exact silhouettes by a fraction
+        of a pixel, good enough for a mask that is eroded anyway, and a third cheaper."""
+        self._prepare(instances, K, width, height)
+        self._scene.bg_color = np.append(np.asarray(background, dtype=float) / 255.0, 1.0)
+        flags = self._pyrender.RenderFlags.SKIP_CULL_FACES | self._pyrender.RenderFlags.FLAT
+        rgb, depth = self._offscreen.render(self._scene, flags=flags)
+        return np.ascontiguousarray(rgb[..., :3]), depth.astype(np.float32)
+
     def render_masks(self, instances, K: np.ndarray, width: int, height: int):
         """Only the exact pass: ``(instance (H,W) uint8, depth (H,W) float32 m)`` as in `render`."""
         return self._segmentation_pass(self._prepare(instances, K, width, height))

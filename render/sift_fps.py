@@ -83,24 +83,25 @@ def holdout_poses(model, settings: JobSettings, distance: float) -> np.ndarray:
 
 def capture_views(renderer, model, poses, K, size: int, detector, margin_px: int, timer: StageTimer,
                   keep_rgb: bool = False) -> list:
-    """Render the model unlit at each pose and detect keypoints inside its eroded mask.
+    """Render the model unlit at each pose and detect keypoints inside its eroded mask (the
+    colour pass's silhouette is enough: the margin erodes it by several pixels).
 
     Detection of one view runs in a thread while the next view renders (OpenCV and the
     software rasteriser both release the GIL).
     """
 
-    def detect_view(pose, result):
+    def detect_view(pose, rgb, depth):
         with timer("detect"):
-            allowed = inner_mask(result.instance > 0, margin_px)
-            found = detect(detector, result.rgb, allowed)
-        return View(pose, K, size, size, allowed, found, result.rgb if keep_rgb else None)
+            allowed = inner_mask(depth > 0, margin_px)
+            found = detect(detector, rgb, allowed)
+        return View(pose, K, size, size, allowed, found, rgb if keep_rgb else None)
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = []
         for pose in poses:
             with timer("render"):
-                result = renderer.render([(model, pose)], K, size, size)
-            pending.append(pool.submit(detect_view, pose, result))
+                rgb, depth = renderer.render_colour([(model, pose)], K, size, size)
+            pending.append(pool.submit(detect_view, pose, rgb, depth))
         return [future.result() for future in pending]
 
 
