@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 import torch
 
 from kpgen.datasets.augment import AugmentConfig
@@ -34,15 +35,6 @@ from kpgen.datasets.textures import procedural_image
 
 H, W = 480, 640
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
-
-
-def _rotation(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    a, b, c, d = q
-    return np.array([[a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
-                     [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
-                     [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d]])
 
 
 def scene(seed: int) -> Sample:
@@ -57,7 +49,8 @@ def scene(seed: int) -> Sample:
     inst = np.zeros((H, W), np.uint8)
     ids, poses = [], []
     for m in range(int(rng.integers(2, 5))):
-        R, t = _rotation(rng), np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.6, 0.9)])
+        R = Rotation.random(random_state=rng).as_matrix()
+        t = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.6, 0.9)])
         if m % 2 == 0:
             dd = d / np.linalg.norm(d, axis=-1, keepdims=True)
             b = dd @ t

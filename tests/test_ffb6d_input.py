@@ -1,6 +1,7 @@
 """The FFB6D input pipeline (kpgen.datasets.ffb6d_input) on analytic RGB-D scenes."""
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 import pytest
 import torch
 
@@ -18,15 +19,6 @@ OBJECTS = [
     {"id": 3, "name": "brick", "keypoints": (np.random.default_rng(2).normal(size=(8, 3)) * 0.04).tolist(),
      "center": [0.001, -0.002, 0.0], "corners": []},
 ]
-
-
-def _rotation(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    a, b, c, d = q
-    return np.array([[a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
-                     [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
-                     [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d]])
 
 
 def analytic_scene(seed: int, height: int = H, width: int = W, plane: bool = True, K=K):
@@ -47,7 +39,7 @@ def analytic_scene(seed: int, height: int = H, width: int = W, plane: bool = Tru
         depth, normal[:] = z, n
     poses = []
     # sphere
-    R1, t1 = _rotation(rng), np.array([-0.09 + rng.uniform(-0.02, 0.02), 0.0, 0.75])
+    R1, t1 = Rotation.random(random_state=rng).as_matrix(), np.array([-0.09 + rng.uniform(-0.02, 0.02), 0.0, 0.75])
     dd = d / np.linalg.norm(d, axis=-1, keepdims=True)
     b = dd @ t1
     disc = b * b - (t1 @ t1 - SPHERE_R ** 2)
@@ -60,7 +52,7 @@ def analytic_scene(seed: int, height: int = H, width: int = W, plane: bool = Tru
     sphere = hit
     poses.append(np.column_stack([R1, t1]))
     # box
-    R2, t2 = _rotation(rng), np.array([0.1, 0.02 + rng.uniform(-0.02, 0.02), 0.8])
+    R2, t2 = Rotation.random(random_state=rng).as_matrix(), np.array([0.1, 0.02 + rng.uniform(-0.02, 0.02), 0.8])
     o = -R2.T @ t2
     db = d @ R2  # rays in the box frame (rows: R2.T @ d)
     with np.errstate(divide="ignore", invalid="ignore"):
