@@ -67,7 +67,7 @@ each reused by every query against it.
 """
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
