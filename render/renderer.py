@@ -117,11 +117,8 @@ class Renderer:
         `kpgen.render.shading`). ``background`` is an RGB uint8 triple.
         """
         nodes = self._prepare(instances, K, width, height)
-        self._scene.bg_color = np.append(np.asarray(background, dtype=float) / 255.0, 1.0)
-        flags = self._pyrender.RenderFlags.SKIP_CULL_FACES | self._pyrender.RenderFlags.FLAT
-        rgb, _ = self._offscreen.render(self._scene, flags=flags)
+        rgb, _ = self._colour_pass(background)
         instance, depth = self._segmentation_pass(nodes)
-        rgb = np.ascontiguousarray(rgb[..., :3])
         if lit:
             rgb = shade(rgb, depth, K, lights, ambient)
         return RenderResult(rgb, depth, instance)
@@ -131,10 +128,7 @@ class Renderer:
         is one of the four multisamples: ``depth > 0`` misses exact silhouettes by a fraction
         of a pixel, good enough for a mask that is eroded anyway, and a third cheaper."""
         self._prepare(instances, K, width, height)
-        self._scene.bg_color = np.append(np.asarray(background, dtype=float) / 255.0, 1.0)
-        flags = self._pyrender.RenderFlags.SKIP_CULL_FACES | self._pyrender.RenderFlags.FLAT
-        rgb, depth = self._offscreen.render(self._scene, flags=flags)
-        return np.ascontiguousarray(rgb[..., :3]), depth.astype(np.float32)
+        return self._colour_pass(background)
 
     def render_masks(self, instances, K: np.ndarray, width: int, height: int):
         """Only the exact pass: ``(instance (H,W) uint8, depth (H,W) float32 m)`` as in `render`."""
@@ -145,6 +139,13 @@ class Renderer:
         nodes = self._place_instances(instances)
         self._place_camera(instances, K, width, height)
         return nodes
+
+    def _colour_pass(self, background):
+        """The unlit, 4x multisampled colour pass of the prepared scene: (rgb, depth)."""
+        self._scene.bg_color = np.append(np.asarray(background, dtype=float) / 255.0, 1.0)
+        flags = self._pyrender.RenderFlags.SKIP_CULL_FACES | self._pyrender.RenderFlags.FLAT
+        rgb, depth = self._offscreen.render(self._scene, flags=flags)
+        return np.ascontiguousarray(rgb[..., :3]), depth.astype(np.float32)
 
     def _segmentation_pass(self, nodes):
         """Instance ids and depth, exact at pixel centres (no multisampling)."""
