@@ -58,12 +58,12 @@ def oracle_auc(test: Path) -> dict:
     from kpgen.model import metrics
     from kpgen.model.config import FFB6DConfig
     from kpgen.model.estimate import estimate_poses, oracle_outputs
-    from kpgen.model.evaluate import frame_ids, object_models, score_frame
+    from kpgen.model.evaluate import frame_ids, keypoint_table, object_models, score_frame
     from kpgen.model.inputs import pipeline_config
 
     dataset = Dataset(test)
     models = object_models(dataset.objects)
-    table = {i: (m["keypoints"], m["center"]) for i, m in models.items()}
+    table = keypoint_table(models)
     inputs = FFB6DDataset([test], pipeline_config(FFB6DConfig.tiny(n_points=2048)), augment=None)
     records = []
     for index, frame in enumerate(frame_ids(dataset)):

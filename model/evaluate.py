@@ -71,22 +71,27 @@ def score_frame(frame: tuple, sample, estimates: list, models: dict, true_keypoi
     return records
 
 
-def network_estimates(checkpoint, dataset_dir, icp: bool = False, device=None, progress=None):
-    """Yield (frame, sample, estimates as dicts, true keypoints (M,K+1,3), seconds) per sample."""
+def keypoint_table(models: dict) -> dict:
+    """id -> (model keypoints (K,3), model centre (3,)), what `estimate_poses` fits to."""
+    return {i: (m["keypoints"], m["center"]) for i, m in models.items()}
+
+
+def network_estimates(checkpoint, dataset: Dataset, models: dict, icp: bool = False, device=None,
+                      progress=None):
+    """Yield (frame, sample, estimates as dicts, true keypoints (M,K+1,3), seconds) per sample
+    of ``dataset``; ``models`` from `object_models`."""
     from kpgen.datasets.ffb6d_input import FFB6DDataset, collate
     from kpgen.model.checkpoint import load_checkpoint
     from kpgen.model.inputs import FFB6DInputs, pipeline_config
     from kpgen.model.train import network_from_checkpoint
 
     ck = load_checkpoint(checkpoint)
-    dataset = Dataset(dataset_dir)
     check_library(ck["objects"], dataset.objects, checkpoint)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     net, config = network_from_checkpoint(ck)
     net = net.to(device).eval()
-    inputs = FFB6DDataset([dataset_dir], pipeline_config(config), augment=None, seed=0)
-    models = object_models(dataset.objects)
-    table = {i: (m["keypoints"], m["center"]) for i, m in models.items()}
+    inputs = FFB6DDataset([dataset.folder], pipeline_config(config), augment=None, seed=0)
+    table = keypoint_table(models)
     refine = _icp(models) if icp else None
     for index, frame in enumerate(frame_ids(dataset)):
         start = time.perf_counter()
@@ -136,7 +141,7 @@ def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, icp: bool = False, pro
     dataset = Dataset(dataset_dir)
     models = object_models(dataset.objects)
     frames, records = [], []
-    for frame, sample, estimates, truth, seconds in network_estimates(checkpoint, dataset_dir, icp,
+    for frame, sample, estimates, truth, seconds in network_estimates(checkpoint, dataset, models, icp,
                                                                       progress=progress):
         records += score_frame(frame, sample, estimates, models, truth)
         frames.append({"scene_id": frame[0], "im_id": frame[1], "time": seconds,

@@ -50,7 +50,7 @@ def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scal
     """Estimate the poses in one frame; writes poses.json and overlay.png; the poses as dicts."""
     from kpgen.datasets.ffb6d_input import build_inputs, collate
     from kpgen.model.checkpoint import load_checkpoint
-    from kpgen.model.evaluate import min_instance_points, object_models
+    from kpgen.model.evaluate import keypoint_table, min_instance_points, object_models
     from kpgen.model.inputs import FFB6DInputs, pipeline_config
     from kpgen.model.train import network_from_checkpoint
 
@@ -71,9 +71,8 @@ def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scal
     with torch.no_grad():
         out = net(FFB6DInputs.from_batch(collate([item])))
     models = object_models(ck["objects"])
-    table = {i: (m["keypoints"], m["center"]) for i, m in models.items()}
     estimates = estimate_poses(item["points"][:, :3], out["seg"][0], out["center_offset"][0],
-                               out["keypoint_offset"][0], table, min_points=min_instance_points(config))
+                               out["keypoint_offset"][0], keypoint_table(models), min_points=min_instance_points(config))
     poses = [{"obj_id": e.obj_id, "name": models[e.obj_id]["name"], "R": e.R.tolist(), "t": e.t.tolist(),
               "score": e.score} for e in estimates]
     out_dir = Path(out_dir)

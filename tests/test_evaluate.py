@@ -12,7 +12,7 @@ from kpgen.datasets.ffb6d_input import FFB6DDataset
 from kpgen.datasets.shards import Dataset
 from kpgen.model import metrics
 from kpgen.model.estimate import estimate_poses, oracle_outputs
-from kpgen.model.evaluate import evaluate_csv, frame_ids, object_models, score_frame
+from kpgen.model.evaluate import evaluate_csv, frame_ids, keypoint_table, object_models, score_frame
 from kpgen.model.inputs import pipeline_config
 from kpgen.model.config import FFB6DConfig
 from kpgen.model.train import TrainConfig, train
@@ -42,7 +42,7 @@ def test_the_oracle_reaches_add_below_1_mm_on_synthetic_scenes(scenes):
     data, _ = scenes
     dataset = Dataset(data)
     models = object_models(dataset.objects)
-    table = {i: (m["keypoints"], m["center"]) for i, m in models.items()}
+    table = keypoint_table(models)
     inputs = FFB6DDataset([data], pipeline_config(FFB6DConfig.tiny(n_points=2048)), augment=None)
     checked = 0
     for index, frame in enumerate(frame_ids(dataset)):
