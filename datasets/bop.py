@@ -38,7 +38,7 @@ from kpgen.mesh import hash_mesh_files, load_model
 from kpgen.datasets.holefill import fill_depth
 from kpgen.datasets.library import LibraryObject, library_entries
 from kpgen.render.renderer import shared_renderer
-from kpgen.render.silhouette import silhouette
+from kpgen.render.silhouette import mask_extent, silhouette
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, MANIFEST, Dataset, Sample, depth_to_mm, mm_to_depth, read_manifest,
     ShardWriter, shard_name, write_manifest,
@@ -495,10 +495,11 @@ def _homogeneous(pose34: np.ndarray) -> np.ndarray:
 def bop_bbox(mask: np.ndarray) -> list:
     """[x, y, w, h] of a boolean (H,W) mask as the BOP toolkit writes it (w = x_max - x_min),
     or [-1, -1, -1, -1] when the mask is empty."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    extent = mask_extent(mask)
+    if extent is None:
         return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+    x0, y0, x1, y1 = extent
+    return [x0, y0, x1 - x0, y1 - y0]
 
 
 def shard_box(bop_box) -> list:

@@ -31,7 +31,7 @@ from kpgen.datasets.sensor import SensorModel, apply_sensor
 from kpgen.datasets.shards import Sample, depth_to_mm
 from kpgen.datasets.textures import procedural_image
 from kpgen.render.renderer import Light
-from kpgen.render.silhouette import silhouettes
+from kpgen.render.silhouette import mask_extent, silhouettes
 
 # fx, fy, cx, cy, width, height
 INTRINSICS = {
@@ -345,10 +345,11 @@ def background(assets: SceneAssets, width: int, height: int, rng) -> np.ndarray:
 
 def visible_box(mask: np.ndarray) -> list:
     """[x, y, w, h] of a (H,W) bool mask; [-1, -1, -1, -1] when empty (as BOP)."""
-    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
-    if len(rows) == 0:
+    extent = mask_extent(mask)
+    if extent is None:
         return [-1, -1, -1, -1]
-    return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
+    x0, y0, x1, y1 = extent
+    return [x0, y0, x1 - x0 + 1, y1 - y0 + 1]
 
 
 def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: int, timer=None) -> Sample:

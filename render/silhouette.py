@@ -37,11 +37,16 @@ class Silhouette:
 
     def box(self):
         """(x_min, y_min, x_max, y_max) inclusive, image pixels; None when empty."""
-        rows, cols = np.nonzero(self.mask.any(axis=1))[0], np.nonzero(self.mask.any(axis=0))[0]
-        if len(rows) == 0:
-            return None
-        return (int(cols[0]) + self.left, int(rows[0]) + self.top,
-                int(cols[-1]) + self.left, int(rows[-1]) + self.top)
+        extent = mask_extent(self.mask)
+        return None if extent is None else tuple(v + o for v, o in zip(extent, (self.left, self.top) * 2))
+
+
+def mask_extent(mask: np.ndarray):
+    """(x_min, y_min, x_max, y_max) inclusive of the set pixels of an (H,W) bool mask; None when empty."""
+    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    if len(rows) == 0:
+        return None
+    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
 
 
 def _window(model, pose, K, width: int, height: int):
