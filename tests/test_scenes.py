@@ -17,10 +17,10 @@ from kpgen.datasets.inspect import info, show, verify
 from kpgen.datasets.sensor import SensorModel, noise_bound
 from kpgen.datasets.shards import Dataset, mm_to_depth
 from kpgen.datasets.synth import SceneSettings, settings_from_dict
-from kpgen.examples import write_examples
 from kpgen.geometry import to_homogeneous
 from kpgen.mesh import load_model
 from kpgen.render.sift_fps import JobSettings, run_and_write
+from meshes import example_library
 
 SMALL_CAMERA = [286.2, 286.8, 161.6, 120.5, 320, 240]  # LineMOD's K at half resolution
 CONFIG = {"intrinsics": SMALL_CAMERA, "objects_per_scene": [3, 5], "distractors": [0, 2]}
@@ -29,13 +29,12 @@ CONFIG = {"intrinsics": SMALL_CAMERA, "objects_per_scene": [3, 5], "distractors"
 @pytest.fixture(scope="module")
 def library(tmp_path_factory, renderer):
     """A library of the two built-in examples and the LM-O duck, keypoint files beside them."""
-    folder = tmp_path_factory.mktemp("library")
-    meshes = write_examples(folder)
+    folder = example_library(tmp_path_factory.mktemp("library"), renderer)
     duck = folder / "duck.ply"
     shutil.copy(asset(SHARED_MESHES["duck"]), duck)
-    for path in [*meshes, duck]:
-        outcome = run_and_write(path, JobSettings(views=16, holdout_views=4), None, folder, False, renderer=renderer)
-        assert outcome.error is None
+    assert run_and_write(duck, JobSettings(views=16, holdout_views=4), None, folder, False,
+                         renderer=renderer).error is None
+    meshes = [folder / "can.glb", folder / "box.glb"]
     text = "".join(f'[[object]]\nid = {i}\nname = "{p.stem}"\nmesh = "{p.name}"\n\n'
                    for i, p in enumerate([*meshes, duck], start=1))
     (folder / "objects.toml").write_text(text)
