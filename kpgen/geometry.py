@@ -81,12 +81,24 @@ CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H,W,3) float32 camera-frame points (m) of an (H,W) depth map in metres (0 gives 0)."""
+    """(H,W,3) float64 camera-frame points (m) of an (H,W) depth map in metres (0 gives 0)."""
     h, w = depth.shape
-    u = (np.arange(w, dtype=np.float32) - K[0, 2]) / K[0, 0]
-    v = (np.arange(h, dtype=np.float32) - K[1, 2]) / K[1, 1]
+    x, y = _ray_coordinates(K, np.arange(w), np.arange(h))
     z = depth.astype(np.float32)
-    return np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+    return np.stack(np.broadcast_arrays(z * x[None, :], z * y[:, None], z), axis=-1)
+
+
+def backproject_pixels(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(N,3) float64 `backproject` points at the pixels (rows, cols) (N,) only; the same numbers."""
+    x, y = _ray_coordinates(K, cols, rows)
+    z = depth.astype(np.float32, copy=False)[rows, cols]
+    return np.column_stack([z * x, z * y, z])
+
+
+def _ray_coordinates(K: np.ndarray, cols: np.ndarray, rows: np.ndarray) -> tuple:
+    """Normalised image coordinates x' = (u - cx) / fx (cols) and y' = (v - cy) / fy (rows), float64."""
+    return ((np.asarray(cols).astype(np.float32) - K[0, 2]) / K[0, 0],
+            (np.asarray(rows).astype(np.float32) - K[1, 2]) / K[1, 1])
 
 
 def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -106,8 +118,6 @@ def normal_components(depth: np.ndarray, K: np.ndarray):
     z = depth.astype(np.float32)
     h, w = z.shape
     fx, fy = np.float32(K[0, 0]), np.float32(K[1, 1])
-    x = ((np.arange(w, dtype=np.float32) - np.float32(K[0, 2])) / fx)[None, :]
-    y = ((np.arange(h, dtype=np.float32) - np.float32(K[1, 2])) / fy)[:, None]
     gu, gv = np.zeros_like(z), np.zeros_like(z)
     gu[:, 1:-1] = (z[:, 2:] - z[:, :-2]) * (0.5 * fx)
     gv[1:-1] = (z[2:] - z[:-2]) * (0.5 * fy)
@@ -115,6 +125,30 @@ def normal_components(depth: np.ndarray, K: np.ndarray):
     complete = np.zeros_like(present)
     complete[1:-1, 1:-1] = (present[1:-1, 1:-1] & present[1:-1, 2:] & present[1:-1, :-2]
                             & present[2:, 1:-1] & present[:-2, 1:-1])
+    return _unit_normals(K, np.arange(w)[None, :], np.arange(h)[:, None], z, gu, gv, complete)
+
+
+def normals_at(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(N,3) float32 `normals_from_depth` at the pixels (rows, cols) (N,) only; the same numbers."""
+    z = depth.astype(np.float32, copy=False)
+    h, w = z.shape
+    fx, fy = np.float32(K[0, 0]), np.float32(K[1, 1])
+    interior = (rows >= 1) & (rows <= h - 2) & (cols >= 1) & (cols <= w - 2)
+    left, right = z[rows, np.maximum(cols - 1, 0)], z[rows, np.minimum(cols + 1, w - 1)]
+    up, down = z[np.maximum(rows - 1, 0), cols], z[np.minimum(rows + 1, h - 1), cols]
+    centre = z[rows, cols]
+    gu = np.where(interior, (right - left) * (0.5 * fx), np.float32(0))
+    gv = np.where(interior, (down - up) * (0.5 * fy), np.float32(0))
+    complete = interior & (centre > 0) & (left > 0) & (right > 0) & (up > 0) & (down > 0)
+    return np.stack(_unit_normals(K, cols, rows, centre, gu, gv, complete), axis=-1)
+
+
+def _unit_normals(K, cols, rows, z, gu, gv, complete):
+    """Unit normal components (x, y, z) from the depth z, its pixel derivatives gu = fx dz/du and
+    gv = fy dz/dv, and where the derivatives are ``complete``; pixels (cols, rows) broadcast."""
+    fx, fy = np.float32(K[0, 0]), np.float32(K[1, 1])
+    x = (np.asarray(cols).astype(np.float32) - np.float32(K[0, 2])) / fx
+    y = (np.asarray(rows).astype(np.float32) - np.float32(K[1, 2])) / fy
     nz = -(z + gu * x + gv * y)
     nx = np.where(complete, gu, -x)
     ny = np.where(complete, gv, -y)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from kpgen.fps import farthest_point_sampling
-from kpgen.geometry import intrinsics, invert, look_at, pixel_rays, project, to_homogeneous
+from kpgen.geometry import (backproject, backproject_pixels, intrinsics, invert, look_at, normals_at,
+                            normals_from_depth, pixel_rays, project, to_homogeneous)
 from kpgen.render.viewpoints import fibonacci_sphere, fill_distance, latlon_grid, view_poses
 
 
@@ -22,6 +23,39 @@ def test_pixel_rays_invert_projection():
     points = np.random.default_rng(0).uniform([-0.3, -0.3, 0.5], [0.3, 0.3, 2.0], (50, 3))
     uv, z = project(K, np.eye(4), points)
     np.testing.assert_allclose(pixel_rays(K, uv) * z[:, None], points, atol=1e-12)
+
+
+def tilted_plane_depth(K, shape=(60, 80)):
+    """Depth (m) of the plane n . X = 0.8 (n tilted 30 degrees about x) at every pixel, and n
+    oriented towards the camera."""
+    h, w = shape
+    n = np.array([0.0, np.sin(np.pi / 6), np.cos(np.pi / 6)])
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    return (0.8 / (rays @ n)).astype(np.float32), -n
+
+
+def test_backprojected_pixels_lie_on_their_plane_and_project_back():
+    K = intrinsics(80.0, 82.0, 40.5, 29.5)
+    depth, normal = tilted_plane_depth(K)
+    points = backproject(depth, K).reshape(-1, 3)
+    np.testing.assert_allclose(points @ -normal, 0.8, rtol=1e-6)
+    uv, _ = project(K, np.eye(4), points)
+    v, u = np.divmod(np.arange(depth.size), depth.shape[1])
+    np.testing.assert_allclose(uv, np.column_stack([u, v]), atol=1e-4)
+
+
+def test_plane_normals_and_the_per_pixel_variants_equal_the_full_maps():
+    K = intrinsics(80.0, 82.0, 40.5, 29.5)
+    depth, normal = tilted_plane_depth(K)
+    full = normals_from_depth(depth, K)
+    np.testing.assert_allclose(full[1:-1, 1:-1] @ normal, 1.0, atol=1e-4)  # interior: the plane's normal
+    depth[20:25, 30:50] = 0  # a hole: its border pixels fall back to the viewing ray
+    rng = np.random.default_rng(0)
+    rows = np.concatenate([rng.integers(0, 60, 400), [0, 59, 22, 19, 25]])
+    cols = np.concatenate([rng.integers(0, 80, 400), [7, 79, 0, 40, 40]])
+    np.testing.assert_array_equal(backproject_pixels(depth, K, rows, cols), backproject(depth, K)[rows, cols])
+    np.testing.assert_array_equal(normals_at(depth, K, rows, cols), normals_from_depth(depth, K)[rows, cols])
 
 
 def test_look_at_points_the_optical_axis_at_the_target_with_image_up_along_up():
