@@ -62,8 +62,8 @@ Default fusions (``InputConfig``):
   config). The last decoder layers (point stage 0, the full image) need no index: the network
   gathers full-image CNN features with ``choose``.
 
-KNN uses `scipy.spatial.cKDTree` (workers=1): one tree per point stage and per fusion map,
-each reused by every query against it.
+KNN uses `kpgen.datasets.camera_knn.CameraKNN` (exact, one core): one per point stage and per
+fusion map, each reused by every query against it.
 """
 
 import time
@@ -73,11 +73,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from kpgen.datasets.augment import AugmentConfig, augment_rgbd, background_files
+from kpgen.datasets.camera_knn import CameraKNN
 from kpgen.datasets.shards import Dataset as ShardDataset
-from kpgen.geometry import backproject, normals_from_depth
+from kpgen.geometry import backproject_pixels, normals_at
 
 STAGES = ("read", "augment", "points", "knn", "fusion", "targets")
 
@@ -184,23 +184,35 @@ class _Timer:
         self.last = now
 
 
-def _tree(points: np.ndarray) -> cKDTree:
-    # balanced trees: building costs a little more, querying (the bulk of the work) less
-    return cKDTree(np.asarray(points, dtype=np.float64))
+class CNNMap:
+    """The XYZ map of the CNN feature map of ``stride`` (module docstring, "Fusion") and a
+    `CameraKNN` over its valid pixels; ``depth`` (H,W) float32 m, 0 = no depth."""
 
+    def __init__(self, depth: np.ndarray, K: np.ndarray, stride: int):
+        h, w = depth.shape
+        self.shape = map_size(h, w, stride)
+        hs, ws = self.shape
+        # source pixel of each map row and column: what cv2.INTER_NEAREST takes
+        self.source_rows, self.source_cols = (np.arange(hs) * h) // hs, (np.arange(ws) * w) // ws
+        ok = depth[self.source_rows[:, None], self.source_cols[None, :]].reshape(-1) > 0
+        self.valid, self.invalid = np.flatnonzero(ok), np.flatnonzero(~ok)
+        self.xyz = backproject_pixels(depth, K, *self.source_pixel(self.valid))  # (V,3) float64
+        self.knn = CameraKNN(self.xyz, K) if len(self.valid) else None
 
-def _knn(tree: cKDTree, queries: np.ndarray, k: int) -> np.ndarray:
-    """(Q,k) int64 indices of the k nearest tree points, nearest first; wraps (repeats the
-    nearest ones) when the tree holds fewer than k points."""
-    n = tree.n
-    if len(queries) == 0:
-        return np.zeros((0, k), np.int64)
-    kk = min(k, n)
-    _, idx = tree.query(queries, k=kk, workers=1)
-    idx = np.asarray(idx, dtype=np.int64).reshape(len(queries), kk)
-    if kk < k:
-        idx = idx[:, np.arange(k) % kk]
-    return idx
+    def source_pixel(self, index: np.ndarray) -> tuple:
+        """(rows, cols) in the full image of the map pixels with flat indices ``index``."""
+        r, c = np.divmod(index, self.shape[1])
+        return self.source_rows[r], self.source_cols[c]
+
+    def fusion_indices(self, points: np.ndarray, points_knn: CameraKNN, k: int) -> tuple:
+        """(r2p (P,k), p2r (H_s*W_s,1)) int64 of the points (P,3) that ``points_knn`` holds."""
+        r2p = np.zeros((len(points), k), np.int64) if self.knn is None else self.valid[self.knn.query(points, k)]
+        p2r = np.empty((self.shape[0] * self.shape[1], 1), np.int64)
+        p2r[self.valid] = points_knn.query(self.xyz, 1)
+        if len(self.invalid):
+            rows, cols = self.source_pixel(self.invalid)
+            p2r[self.invalid] = points_knn.query_pixels(np.column_stack([cols, rows]), 1)
+        return r2p, p2r
 
 
 def choose_points(valid: np.ndarray, n_points: int, min_points: int, rng: np.random.Generator,
@@ -254,13 +266,11 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
     valid = (depth > 0) & (depth <= config.max_depth)
     depth = np.where(valid, depth, np.float32(0))
     choose = choose_points(valid, config.n_points, config.min_points, rng, name)
-    xyz_map = backproject(depth, K)
-    normals = normals_from_depth(smoothed_depth(depth, config), K)
-    rgb_flat = rgb.reshape(-1, 3)
+    rows, cols = np.divmod(choose, w)
     points = np.empty((config.n_points, 9), np.float32)
-    points[:, :3] = xyz_map.reshape(-1, 3)[choose]
-    points[:, 3:6] = rgb_flat[choose] / np.float32(255)
-    points[:, 6:] = normals.reshape(-1, 3)[choose]
+    points[:, :3] = backproject_pixels(depth, K, rows, cols)
+    points[:, 3:6] = rgb[rows, cols] / np.float32(255)
+    points[:, 6:] = normals_at(smoothed_depth(depth, config), K, rows, cols)
     rgb_chw = np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / np.float32(255)
     timer.lap("points")
 
@@ -268,44 +278,21 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
     sizes = config.stage_sizes
     xyz = [points[:n, :3] for n in sizes]
     xyz = [np.ascontiguousarray(x) for x in xyz]
-    trees = [_tree(x) for x in xyz]
+    trees = [CameraKNN(x, K) for x in xyz]
     neighbors, pool, up = [], [], []
     k = config.knn
     for i in range(config.n_stages):
-        nb = _knn(trees[i], xyz[i], k)
+        nb = trees[i].query(xyz[i], k)
         neighbors.append(nb)
         pool.append(np.ascontiguousarray(nb[:sizes[i + 1]]))
-        up.append(_knn(trees[i + 1], xyz[i], 1))
+        up.append(trees[i + 1].query(xyz[i], 1))
     timer.lap("knn")
 
     # -- fusion indices ----------------------------------------------------------------
-    maps, trees2d = {}, {}
-    u_pts = (choose % w).astype(np.float64)
-    v_pts = (choose // w).astype(np.float64)
+    maps = {stride: CNNMap(depth, K, stride) for stride in {s for s, _ in config.enc_fusions + config.dec_fusions}}
 
     def fusion(stride, stage):
-        if stride not in maps:
-            hs, ws = map_size(h, w, stride)
-            small = cv2.resize(xyz_map, (ws, hs), interpolation=cv2.INTER_NEAREST).reshape(-1, 3)
-            ok = small[:, 2] > 0
-            good = np.flatnonzero(ok)
-            maps[stride] = (small, ok, good, _tree(small[good]) if len(good) else None, (hs, ws))
-        small, ok, good, pix_tree, (hs, ws) = maps[stride]
-        pts = xyz[stage]
-        if pix_tree is None:
-            r2p = np.zeros((len(pts), k), np.int64)
-        else:
-            r2p = good[_knn(pix_tree, pts, k)]
-        p2r = np.empty((hs * ws, 1), np.int64)
-        p2r[ok] = _knn(trees[stage], small[ok], 1)
-        bad = np.flatnonzero(~ok)
-        if len(bad):
-            src_u = np.floor((bad % ws) * (w / ws))
-            src_v = np.floor((bad // ws) * (h / hs))
-            if stage not in trees2d:
-                trees2d[stage] = cKDTree(np.column_stack([u_pts[:len(pts)], v_pts[:len(pts)]]))
-            p2r[bad] = _knn(trees2d[stage], np.column_stack([src_u, src_v]), 1)
-        return r2p, p2r
+        return maps[stride].fusion_indices(xyz[stage], trees[stage], k)
 
     enc = [fusion(s, p) for s, p in config.enc_fusions]
     dec = [fusion(s, p) for s, p in config.dec_fusions]
@@ -411,7 +398,7 @@ class FFB6DDataset(torch.utils.data.Dataset):
         if self._datasets is None:
             self._datasets = [ShardDataset(f) for f in self.folders]
         start = time.perf_counter()
-        sample = self._datasets[part][local]
+        sample = self._datasets[part].read(local, skip=("depth",))  # the raw sensor depth is not an input
         if self.timings is not None:
             self.timings["read"] = self.timings.get("read", 0.0) + time.perf_counter() - start
         choice_rng, aug_rng = self.generators(index)

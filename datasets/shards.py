@@ -169,10 +169,14 @@ class ShardReader:
         return len(self._handle()["seed"])
 
     def __getitem__(self, i: int) -> Sample:
+        return self.read(i)
+
+    def read(self, i: int, skip=()) -> Sample:
+        """Sample ``i``; the image fields named in ``skip`` are not read (None in the Sample)."""
         f = self._handle()
         obj_id = f["obj_id"][i]
         valid = obj_id >= 0
-        fields = {name: f[name][i] for name in IMAGE_FIELDS}
+        fields = {name: None if name in skip else f[name][i] for name in IMAGE_FIELDS}
         fields.update({name: f[name][i][valid] for name in INSTANCE_FIELDS})
         return Sample(K=f["K"][i], seed=int(f["seed"][i]), **fields)
 
@@ -255,7 +259,11 @@ class Dataset:
         return int(self._starts[-1])
 
     def __getitem__(self, i: int) -> Sample:
+        return self.read(i)
+
+    def read(self, i: int, skip=()) -> Sample:
+        """Sample ``i``; the image fields named in ``skip`` are not read (None in the Sample)."""
         if not 0 <= i < len(self):
             raise IndexError(f"sample {i} is outside 0..{len(self) - 1}")
         shard = int(np.searchsorted(self._starts, i, side="right") - 1)
-        return self.shards[shard][i - int(self._starts[shard])]
+        return self.shards[shard].read(i - int(self._starts[shard]), skip)
