@@ -108,16 +108,17 @@ def stage_times(folder, augment, runs):
 
 
 def loader_rate(folder, workers, runs, batch_size=4):
-    """Median samples per second through a DataLoader with ``workers`` workers (augmentation on)."""
+    """Median samples per second through a DataLoader with ``workers`` persistent workers
+    (augmentation on), over ``runs`` epochs after a warm-up epoch (worker start-up excluded)."""
     ds = FFB6DDataset(folder, InputConfig(), augment=AugmentConfig(), seed=0)
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=workers,
+                                         collate_fn=collate, persistent_workers=True)
     rates = []
-    for run in range(runs):
-        ds.set_epoch(run)
-        loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=workers,
-                                             collate_fn=collate, persistent_workers=False)
+    for run in range(runs + 1):
         start = time.perf_counter()
         count = sum(len(batch["index"]) for batch in loader)
-        rates.append(count / (time.perf_counter() - start))
+        if run:
+            rates.append(count / (time.perf_counter() - start))
     return statistics.median(rates)
 
 
