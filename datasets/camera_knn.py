@@ -1,10 +1,12 @@
 """Exact k-nearest neighbours among points that one pinhole camera sees.
 
 Every point set of the FFB6D input pipeline (the sampled points, the pixels of the CNN stages'
-XYZ maps) lies in front of one camera, so it can be bucketed by the image block each point
-projects into; a query then visits rings of blocks around its own projection, nearest ring
-first, skips every block that provably holds nothing closer than its k-th best so far, and stops
-at the first ring of which that holds as a whole.
+XYZ maps) lies in front of one camera, so it can be bucketed by the square image block each
+point projects into. Queries are grouped by the block they project into (or the nearest block,
+when they project outside the grid); a group gathers the points of the blocks within ``reach``
+rings of its own block, nearest rings first, and each query takes its k nearest among them. A
+query is done when the bound below proves that no point outside the gathered region is nearer
+than its k-th; the group's other queries retry with one more ring.
 
 The bound. Write x = ((u - cx) / fx, (v - cy) / fy) for the normalised image coordinates of a
 point and d = (x, 1) for its viewing ray. A point P lies on its ray, so a query Q at depth z_Q
@@ -13,14 +15,13 @@ is at least as far from P as from that ray:
     |Q - P| >= |Q| sin(angle(d_Q, d_P)) = z_Q |d_Q x d_P| / |d_P| >= z_Q delta / sqrt(1 + (r_Q + delta)^2)
 
 with delta = |x_Q - x_P| (the first two components of d_Q x d_P) and r_Q = |x_Q| (so |x_P| <=
-r_Q + delta). The right-hand side grows with delta, and a point whose pixel is g pixels (in the
-image plane) from Q's projection has delta >= g / max(fx, fy): a block at pixel gap g holds
-nothing nearer than that bound at delta = g / max(fx, fy). For distances in the image plane the
+r_Q + delta). The right-hand side grows with delta, and a point whose pixel is g pixels (in u
+or v) from Q's projection has delta >= g / max(fx, fy). For distances in the image plane the
 bound is g itself.
 
-`CameraKNN.query` answers 3D queries, `CameraKNN.query_pixels` image-plane ones. The search is one
-compiled (numba) loop on one core; its results equal brute force up to the order of equally
-distant points.
+`CameraKNN.query` answers 3D queries, `CameraKNN.query_pixels` image-plane ones, in compiled
+(numba) loops on one core; the results equal brute force up to the order of equally distant
+points.
 """
 
 import numba
@@ -35,7 +36,7 @@ class CameraKNN:
 
     per_block: mean points per block over the points' pixel bounding box (blocks are square, at
     least a pixel, at most 1024 to a side); smaller blocks waste fewer distance tests, larger
-    ones fewer block visits.
+    ones less bookkeeping.
     """
 
     def __init__(self, points: np.ndarray, K: np.ndarray, per_block: float = 2.0):
@@ -46,9 +47,11 @@ class CameraKNN:
             raise ValueError("CameraKNN: every point must lie in front of the camera (z > 0)")
         K = np.asarray(K, dtype=np.float64)
         self.camera = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-        self.order, self.start, origin, block, nbu, nbv = _bucket(points, self.camera, per_block)
+        self.per_block = float(per_block)
+        uv, origin, block, nbu, nbv = _grid(points, self.camera, self.per_block)
         self.grid = (origin, block, nbu, nbv)
-        self.points, self.uv = _gather(points, self.order, self.camera)  # block by block
+        self.order, self.start = _sort_by_block(uv, *self.grid)
+        self.points, self.uv = points[self.order], uv[self.order]  # block by block
 
     def __len__(self) -> int:
         return len(self.points)
@@ -70,38 +73,40 @@ class CameraKNN:
         if k < 1:
             raise ValueError("k must be at least 1")
         kk = min(k, len(self.points))
-        found = _ring_search(coords, self.start, *self.grid, queries, kk, self.camera)
+        # rings enough that the first gathered region holds about 2k points
+        reach = max(1, int(np.ceil((np.sqrt(2.0 * kk / self.per_block) - 1.0) / 2.0)))
+        found = _search_by_block(coords, self.start, *self.grid, queries, kk, self.camera, reach)
         idx = self.order[found]
         return idx if kk == k else idx[:, np.arange(k) % kk]
 
 
-@numba.njit(cache=True, inline="always")
-def _project(points, i, camera):
-    """Pixel position (u, v) of ``points[i]``."""
-    return (camera[0] * points[i, 0] / points[i, 2] + camera[2],
-            camera[1] * points[i, 1] / points[i, 2] + camera[3])
+@numba.njit(cache=True)
+def _grid(points, camera, per_block):
+    """Pixel positions uv (N,2) of the points and their block grid: (uv, origin (2,) pixels,
+    block side in pixels, nbu, nbv)."""
+    n = points.shape[0]
+    uv = np.empty((n, 2))
+    for i in range(n):
+        uv[i, 0] = camera[0] * points[i, 0] / points[i, 2] + camera[2]
+        uv[i, 1] = camera[1] * points[i, 1] / points[i, 2] + camera[3]
+    lo_u, lo_v = uv[:, 0].min(), uv[:, 1].min()
+    extent_u, extent_v = max(uv[:, 0].max() - lo_u, 1.0), max(uv[:, 1].max() - lo_v, 1.0)
+    block = max(np.sqrt(extent_u * extent_v * per_block / n), max(extent_u, extent_v) / 1024.0, 1.0)
+    return uv, np.array([lo_u, lo_v]), block, int(extent_u / block) + 1, int(extent_v / block) + 1
 
 
 @numba.njit(cache=True)
-def _bucket(points, camera, per_block):
-    """The block grid of the points (N,3) and a counting sort of them by block.
-
-    Returns (order (N,), start (nbu*nbv+1,), origin (2,) pixels, block side (pixels), nbu, nbv):
-    blocks are numbered row-major (bv * nbu + bu), block b holds the points order[start[b]:start[b+1]].
-    """
-    n = points.shape[0]
-    lo_u, lo_v, hi_u, hi_v = np.inf, np.inf, -np.inf, -np.inf
-    for i in range(n):
-        u, v = _project(points, i, camera)
-        lo_u, hi_u, lo_v, hi_v = min(lo_u, u), max(hi_u, u), min(lo_v, v), max(hi_v, v)
-    extent_u, extent_v = max(hi_u - lo_u, 1.0), max(hi_v - lo_v, 1.0)
-    block = max(np.sqrt(extent_u * extent_v * per_block / n), max(extent_u, extent_v) / 1024.0, 1.0)
-    nbu, nbv = int(extent_u / block) + 1, int(extent_v / block) + 1
+def _sort_by_block(uv, origin, block, nbu, nbv):
+    """Counting sort of pixel positions (N,2) by block, blocks numbered row-major (bv * nbu + bu),
+    positions outside the grid taken by the nearest block: (order (N,), start (nbu*nbv+1,));
+    block b holds order[start[b]:start[b+1]]."""
+    n = uv.shape[0]
     cell = np.empty(n, np.int64)
     start = np.zeros(nbu * nbv + 1, np.int64)
     for i in range(n):
-        u, v = _project(points, i, camera)
-        cell[i] = min(int((v - lo_v) / block), nbv - 1) * nbu + min(int((u - lo_u) / block), nbu - 1)
+        bu = min(max(int(np.floor((uv[i, 0] - origin[0]) / block)), 0), nbu - 1)
+        bv = min(max(int(np.floor((uv[i, 1] - origin[1]) / block)), 0), nbv - 1)
+        cell[i] = bv * nbu + bu
         start[cell[i] + 1] += 1
     for b in range(nbu * nbv):
         start[b + 1] += start[b]
@@ -110,91 +115,118 @@ def _bucket(points, camera, per_block):
     for i in range(n):
         order[fill[cell[i]]] = i
         fill[cell[i]] += 1
-    return order, start, np.array([lo_u, lo_v]), block, nbu, nbv
+    return order, start
 
 
 @numba.njit(cache=True)
-def _gather(points, order, camera):
-    """The points (N,3) and their pixel positions (N,2) in ``order``."""
-    n = len(order)
-    sorted_points, uv = np.empty((n, 3)), np.empty((n, 2))
-    for j in range(n):
-        sorted_points[j] = points[order[j]]
-        uv[j, 0], uv[j, 1] = _project(points, order[j], camera)
-    return sorted_points, uv
-
-
-@numba.njit(cache=True, inline="always")
-def _scan(coords, j0, j1, queries, q, best_d, best_j):
-    """Insert rows j0..j1-1 of ``coords`` into the ascending best list of query ``q``."""
-    k = len(best_d)
-    for j in range(j0, j1):
-        dx, dy = coords[j, 0] - queries[q, 0], coords[j, 1] - queries[q, 1]
-        d = dx * dx + dy * dy
-        if coords.shape[1] == 3:
-            dz = coords[j, 2] - queries[q, 2]
-            d += dz * dz
-        if d < best_d[k - 1]:
-            slot = k - 1
-            while slot > 0 and best_d[slot - 1] > d:
-                best_d[slot] = best_d[slot - 1]
-                best_j[slot] = best_j[slot - 1]
-                slot -= 1
-            best_d[slot] = d
-            best_j[slot] = j
+def _gather(coords, start, nbu, nbv, bu, bv, rings, xs, ys, zs, which):
+    """Copy the points of the blocks within ``rings`` of block (bu, bv), nearest rings first,
+    into xs, ys, zs (N,) (zs untouched for 2-column coords) and their rows into ``which``;
+    returns how many."""
+    c = 0
+    for ring in range(rings + 1):
+        for rv in range(max(bv - ring, 0), min(bv + ring, nbv - 1) + 1):
+            step = 1 if rv == bv - ring or rv == bv + ring else 2 * ring
+            for ru in range(bu - ring, bu + ring + 1, step):
+                if 0 <= ru < nbu:
+                    b = rv * nbu + ru
+                    for j in range(start[b], start[b + 1]):
+                        xs[c], ys[c] = coords[j, 0], coords[j, 1]
+                        if coords.shape[1] == 3:
+                            zs[c] = coords[j, 2]
+                        which[c] = j
+                        c += 1
+    return c
 
 
 @numba.njit(cache=True)
-def _ring_search(coords, start, origin, block, nbu, nbv, queries, k, camera):
-    """(Q,k) rows of ``coords`` (sorted by block) nearest to each query row, nearest first.
+def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera, reach):
+    """(Q,k) rows of ``coords`` (sorted by block) nearest to each query, nearest first.
 
     Queries with 3 columns are camera-frame points (3D distance, projected with ``camera`` =
-    fx, fy, cx, cy); with 2 columns, pixel positions (image-plane distance). Each query scans
-    the 3x3 blocks around its own (rings 0 and 1, three contiguous runs of rows), then the
-    rings beyond as far as the bounds of the module docstring demand.
+    fx, fy, cx, cy); with 2 columns, pixel positions (image-plane distance). Module docstring:
+    the method and its bound.
     """
     n_queries, dims = queries.shape
     in_3d = dims == 3
     per_px = _SAFETY / max(camera[0], camera[1]) if in_3d else _SAFETY
-    out = np.empty((n_queries, k), np.int64)
-    best_d = np.empty(k)  # squared distances, ascending
-    best_j = np.empty(k, np.int64)
+    query_uv, depth, radius = np.empty((n_queries, 2)), np.ones(n_queries), np.zeros(n_queries)
     for q in range(n_queries):
         if in_3d:
-            z = queries[q, 2]
-            xn, yn = queries[q, 0] / z, queries[q, 1] / z
-            r = np.sqrt(xn * xn + yn * yn)
-            u, v = camera[0] * xn + camera[2], camera[1] * yn + camera[3]
+            depth[q] = queries[q, 2]
+            xn, yn = queries[q, 0] / depth[q], queries[q, 1] / depth[q]
+            radius[q] = np.sqrt(xn * xn + yn * yn)
+            query_uv[q, 0], query_uv[q, 1] = camera[0] * xn + camera[2], camera[1] * yn + camera[3]
         else:
-            z, r = 1.0, 0.0
-            u, v = queries[q, 0], queries[q, 1]
-        for slot in range(k):
-            best_d[slot], best_j[slot] = np.inf, 0
-        fu, fv = (u - origin[0]) / block, (v - origin[1]) / block  # position in block units
-        bu, bv = int(np.floor(fu)), int(np.floor(fv))
-        inset = min(fu - bu, bu + 1 - fu, fv - bv, bv + 1 - fv)
-        u0, u1 = max(bu - 1, 0), min(bu + 1, nbu - 1)
-        if u0 <= u1:
-            for rv in range(max(bv - 1, 0), min(bv + 1, nbv - 1) + 1):
-                _scan(coords, start[rv * nbu + u0], start[rv * nbu + u1 + 1], queries, q, best_d, best_j)
-        last_ring = max(abs(bu), abs(nbu - 1 - bu), abs(bv), abs(nbv - 1 - bv))
-        for ring in range(2, last_ring + 1):
-            # squared bound per squared block of gap, valid for every block of this ring
-            if in_3d:
-                widest = 1.5 * (ring + 1) * block * per_px  # >= delta of any block of the ring
-                scale = (z * block * per_px) ** 2 / (1.0 + (r + widest) ** 2)
-            else:
-                scale = (block * per_px) ** 2
-            if scale * (ring - 1 + inset) ** 2 >= best_d[k - 1]:
-                break
-            for rv in range(max(bv - ring, 0), min(bv + ring, nbv - 1) + 1):
-                step = 1 if rv == bv - ring or rv == bv + ring else 2 * ring
-                gap_v = max(rv - fv, fv - rv - 1.0, 0.0)
-                for ru in range(bu - ring, bu + ring + 1, step):
-                    gap_u = max(ru - fu, fu - ru - 1.0, 0.0)
-                    if 0 <= ru < nbu and scale * (gap_u * gap_u + gap_v * gap_v) < best_d[k - 1]:
-                        b = rv * nbu + ru
-                        _scan(coords, start[b], start[b + 1], queries, q, best_d, best_j)
-        for slot in range(k):
-            out[q, slot] = best_j[slot]
+            query_uv[q, 0], query_uv[q, 1] = queries[q, 0], queries[q, 1]
+    q_order, q_start = _sort_by_block(query_uv, origin, block, nbu, nbv)
+
+    n = coords.shape[0]
+    xs, ys, zs, dist = np.empty(n), np.empty(n), np.zeros(n), np.empty(n)
+    which = np.empty(n, np.int64)
+    best_d, best_j = np.empty(k), np.empty(k, np.int64)
+    pending = np.empty(n_queries, np.int64)
+    out = np.empty((n_queries, k), np.int64)
+    for b in range(nbu * nbv):
+        n_pending = q_start[b + 1] - q_start[b]
+        if n_pending == 0:
+            continue
+        pending[:n_pending] = q_order[q_start[b]:q_start[b + 1]]
+        bu, bv = b % nbu, b // nbu
+        rings = reach
+        while n_pending > 0:
+            c = _gather(coords, start, nbu, nbv, bu, bv, rings, xs, ys, zs, which)
+            u0, u1, v0, v1 = bu - rings, bu + rings, bv - rings, bv + rings
+            whole = u0 <= 0 and v0 <= 0 and u1 >= nbu - 1 and v1 >= nbv - 1
+            kept = 0
+            for t in range(n_pending):
+                q = pending[t]
+                # the k nearest gathered points: squared distances ascending in best_d, their
+                # gathered positions in best_j (inf / 0 while fewer than k are gathered)
+                qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2] if in_3d else 0.0
+                for i in range(c):
+                    dx, dy, dz = xs[i] - qx, ys[i] - qy, zs[i] - qz
+                    dist[i] = dx * dx + dy * dy + dz * dz
+                for slot in range(k):
+                    best_d[slot], best_j[slot] = np.inf, 0
+                if k == 1:
+                    for i in range(c):
+                        if dist[i] < best_d[0]:
+                            best_d[0], best_j[0] = dist[i], i
+                else:
+                    filled = 0
+                    for i in range(c):
+                        d = dist[i]
+                        if filled < k:
+                            slot = filled
+                            filled += 1
+                        elif d < best_d[k - 1]:
+                            slot = k - 1
+                        else:
+                            continue
+                        while slot > 0 and best_d[slot - 1] > d:
+                            best_d[slot], best_j[slot] = best_d[slot - 1], best_j[slot - 1]
+                            slot -= 1
+                        best_d[slot], best_j[slot] = d, i
+                # block units from the query to the nearest block outside the region
+                fu, fv = (query_uv[q, 0] - origin[0]) / block, (query_uv[q, 1] - origin[1]) / block
+                gap = np.inf
+                if u0 > 0:
+                    gap = min(gap, fu - u0)
+                if u1 < nbu - 1:
+                    gap = min(gap, u1 + 1 - fu)
+                if v0 > 0:
+                    gap = min(gap, fv - v0)
+                if v1 < nbv - 1:
+                    gap = min(gap, v1 + 1 - fv)
+                delta = max(gap, 0.0) * block * per_px
+                bound = (depth[q] * delta) ** 2 / (1.0 + (radius[q] + delta) ** 2) if in_3d else delta * delta
+                if whole or best_d[k - 1] <= bound:
+                    for slot in range(k):
+                        out[q, slot] = which[best_j[slot]]
+                else:
+                    pending[kept] = q
+                    kept += 1
+            n_pending = kept
+            rings += 1
     return out
