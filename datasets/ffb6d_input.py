@@ -417,7 +417,9 @@ def collate(batch: list) -> dict:
 
     Lists of per-stage arrays stay lists (of (B, ...) tensors). The per-instance ground truth
     (obj_id, pose, keypoints_cam, center_cam) is padded to the batch's largest M with -1
-    (obj_id) and NaN (the others), as in the shards.
+    (obj_id) and NaN (the others), as in the shards. In a DataLoader worker the tensors are made
+    in shared memory (`torch.utils.data.default_collate` does that), so that handing them to the
+    main process copies nothing.
     """
     if not batch:
         raise ValueError("collate needs at least one sample")
@@ -425,7 +427,7 @@ def collate(batch: list) -> dict:
     m = max(len(b["obj_id"]) for b in batch)
     for key, first in batch[0].items():
         if isinstance(first, list):
-            out[key] = [torch.from_numpy(np.stack([b[key][i] for b in batch])) for i in range(len(first))]
+            out[key] = [_stack(key, [b[key][i] for b in batch]) for i in range(len(first))]
         elif key == "obj_id" or key in PAD_FLOAT:
             fill = -1 if key == "obj_id" else np.nan
             arrays = []
@@ -433,10 +435,14 @@ def collate(batch: list) -> dict:
                 a = np.asarray(b[key])
                 pad = np.full((m - len(a), *a.shape[1:]), fill, dtype=a.dtype)
                 arrays.append(np.concatenate([a, pad]))
-            out[key] = torch.from_numpy(np.stack(arrays))
+            out[key] = _stack(key, arrays)
         else:
-            shapes = {np.shape(b[key]) for b in batch}
-            if len(shapes) > 1:
-                raise ValueError(f"collate: field {key!r} has different shapes {sorted(shapes)} in one batch")
-            out[key] = torch.from_numpy(np.stack([np.asarray(b[key]) for b in batch]))
+            out[key] = _stack(key, [b[key] for b in batch])
     return out
+
+
+def _stack(key: str, arrays: list) -> torch.Tensor:
+    shapes = {np.shape(a) for a in arrays}
+    if len(shapes) > 1:
+        raise ValueError(f"collate: field {key!r} has different shapes {sorted(shapes)} in one batch")
+    return torch.utils.data.default_collate([torch.from_numpy(np.asarray(a)) for a in arrays])
