@@ -9,6 +9,9 @@ colours, written with `write_shard`), then measures with the default `InputConfi
   with augmentation on and off;
 - samples per second through a `torch.utils.data.DataLoader` with 1 and 2 workers
   (augmentation on, `collate`, batch size 4; median of several passes);
+- the baseline: every 3D index search of one sample (KNN pyramids, r2p, p2r) with scipy's
+  `cKDTree` (one thread; what the pipeline used before `CameraKNN`) against `CameraKNN`, each
+  building its structure and querying, median of several passes, and their ratio;
 
 and ends with one JSON line. The goal is >= 10 samples per second per core.
 
@@ -25,11 +28,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 import torch
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from kpgen.datasets.augment import AugmentConfig
-from kpgen.datasets.ffb6d_input import STAGES, FFB6DDataset, InputConfig, collate
+from kpgen.datasets.camera_knn import CameraKNN
+from kpgen.datasets.ffb6d_input import STAGES, CNNMap, FFB6DDataset, InputConfig, ObjectTable, build_inputs, collate
 from kpgen.datasets.shards import FORMAT, FORMAT_VERSION, Sample, write_manifest, write_shard
 from kpgen.datasets.textures import procedural_image
 
@@ -80,10 +85,15 @@ def scene(seed: int) -> Sample:
                   seed=seed)
 
 
-def make_dataset(folder: Path, count: int) -> Path:
+def library() -> list:
+    """Manifest "objects" entries of the two analytic objects (ids 1 and 2), 8 keypoints each."""
     rng = np.random.default_rng(0)
-    objects = [{"id": i, "name": f"obj{i}", "keypoints": (rng.normal(size=(8, 3)) * 0.03).tolist(),
-                "center": [0.0, 0.0, 0.0], "corners": []} for i in (1, 2)]
+    return [{"id": i, "name": f"obj{i}", "keypoints": (rng.normal(size=(8, 3)) * 0.03).tolist(),
+             "center": [0.0, 0.0, 0.0], "corners": []} for i in (1, 2)]
+
+
+def make_dataset(folder: Path, count: int) -> Path:
+    objects = library()
     entry = write_shard(folder / "shard-00000.h5", [scene(s) for s in range(count)])
     write_manifest(folder, {"format": FORMAT, "format_version": FORMAT_VERSION, "objects": objects,
                             "shards": [entry]})
@@ -122,6 +132,36 @@ def loader_rate(folder, workers, runs, batch_size=4):
     return statistics.median(rates)
 
 
+def index_searches(sample: Sample, config: InputConfig) -> list:
+    """(points (N,3), queries (Q,3), k) of every 3D index search `build_inputs` runs on ``sample``."""
+    x = build_inputs(sample, ObjectTable(library()), config, rng=0)
+    depth = sample.depth_filled.astype(np.float32) * np.float32(0.001)
+    xyz, k = x["xyz"], config.knn
+    searches = []
+    for i in range(config.n_stages):
+        searches += [(xyz[i], xyz[i], k), (xyz[i + 1], xyz[i], 1)]
+    for stride, stage in config.enc_fusions + config.dec_fusions:
+        pixels = CNNMap(depth, sample.K.astype(np.float64), stride).xyz
+        searches += [(pixels, xyz[stage], k), (xyz[stage], pixels, 1)]
+    return searches
+
+
+def search_times(sample: Sample, runs: int) -> dict:
+    """Median seconds of all index searches of ``sample`` with cKDTree and with CameraKNN."""
+    searches = index_searches(sample, InputConfig())
+    K = sample.K.astype(np.float64)
+    backends = {"ckdtree": lambda p, q, k: cKDTree(p).query(q, k=k, workers=1),
+                "camera_knn": lambda p, q, k: CameraKNN(p, K).query(q, k)}
+    times = {name: [] for name in backends}
+    for _ in range(runs + 1):  # the first pass warms up (and compiles) and is dropped
+        for name, search in backends.items():
+            start = time.perf_counter()
+            for points, queries, k in searches:
+                search(points, queries, k)
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t[1:]) for name, t in times.items()}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=24)
@@ -144,6 +184,12 @@ def main(argv=None):
             result[f"loader_samples_per_s_{workers}_workers"] = round(rate, 2)
             result[f"loader_samples_per_s_per_worker_{workers}_workers"] = round(rate / workers, 2)
             print(f"DataLoader, {workers} worker(s): {rate:.1f} samples/s", file=sys.stderr)
+        searches = search_times(scene(0), args.runs)
+        result["index_search_ms"] = {name: round(t * 1e3, 2) for name, t in searches.items()}
+        result["index_search_speedup_vs_ckdtree"] = round(searches["ckdtree"] / searches["camera_knn"], 2)
+        print(f"index searches of one sample: cKDTree {searches['ckdtree'] * 1e3:.1f} ms, CameraKNN "
+              f"{searches['camera_knn'] * 1e3:.1f} ms ({result['index_search_speedup_vs_ckdtree']:.2f}x)",
+              file=sys.stderr)
         result["goal_samples_per_s_per_core"] = 10
         result["meets_goal"] = result["samples_per_s_1core_augment"] >= 10
     print(json.dumps(result))
