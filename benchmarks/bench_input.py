@@ -191,7 +191,9 @@ def main(argv=None):
               f"{searches['camera_knn'] * 1e3:.1f} ms ({result['index_search_speedup_vs_ckdtree']:.2f}x)",
               file=sys.stderr)
         result["goal_samples_per_s_per_core"] = 10
-        result["meets_goal"] = result["samples_per_s_1core_augment"] >= 10
+        # per core: in this process on one core, and through 2 workers on all cores
+        result["meets_goal"] = (result["samples_per_s_1core_augment"] >= 10
+                                and result["loader_samples_per_s_2_workers"] / min(cores, 2) >= 10)
     print(json.dumps(result))
 
 
