@@ -39,7 +39,8 @@ index, seed       int64 ()                        the item's index, the sample's
 Fusion. A fusion pairs a CNN feature map of stride ``s`` (size H_s x W_s with
 H_s = ceil(H / s), W_s = ceil(W / s), what a padded strided convolution gives) with the points of
 one point stage p. Its XYZ map is the camera-frame XYZ of the (filtered) filled depth
-(`kpgen.geometry.backproject`) resized to (H_s, W_s) with ``cv2.INTER_NEAREST``; a map pixel is
+(`kpgen.geometry.backproject`) resized to (H_s, W_s) with ``cv2.INTER_NEAREST`` (map pixel
+(r, c) takes full-image pixel (floor(r*H/H_s), floor(c*W/W_s)), `CNNMap`); a map pixel is
 *valid* when it has depth. Per fusion:
 
 - ``r2p`` int64 (N_p, k): the k valid map pixels (flat index r*W_s + c) nearest in 3D to each
@@ -278,24 +279,20 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
     sizes = config.stage_sizes
     xyz = [points[:n, :3] for n in sizes]
     xyz = [np.ascontiguousarray(x) for x in xyz]
-    trees = [CameraKNN(x, K) for x in xyz]
+    stage_knn = [CameraKNN(x, K) for x in xyz]
     neighbors, pool, up = [], [], []
     k = config.knn
     for i in range(config.n_stages):
-        nb = trees[i].query(xyz[i], k)
+        nb = stage_knn[i].query(xyz[i], k)
         neighbors.append(nb)
         pool.append(np.ascontiguousarray(nb[:sizes[i + 1]]))
-        up.append(trees[i + 1].query(xyz[i], 1))
+        up.append(stage_knn[i + 1].query(xyz[i], 1))
     timer.lap("knn")
 
     # -- fusion indices ----------------------------------------------------------------
     maps = {stride: CNNMap(depth, K, stride) for stride in {s for s, _ in config.enc_fusions + config.dec_fusions}}
-
-    def fusion(stride, stage):
-        return maps[stride].fusion_indices(xyz[stage], trees[stage], k)
-
-    enc = [fusion(s, p) for s, p in config.enc_fusions]
-    dec = [fusion(s, p) for s, p in config.dec_fusions]
+    enc = [maps[s].fusion_indices(xyz[p], stage_knn[p], k) for s, p in config.enc_fusions]
+    dec = [maps[s].fusion_indices(xyz[p], stage_knn[p], k) for s, p in config.dec_fusions]
     timer.lap("fusion")
 
     # -- labels and targets ------------------------------------------------------------
