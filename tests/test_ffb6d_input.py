@@ -1,5 +1,8 @@
-"""The FFB6D input pipeline (kpgen.datasets.ffb6d_input) on analytic RGB-D scenes."""
+"""The FFB6D input pipeline (kpgen.datasets.ffb6d_input) on analytic RGB-D scenes and a real frame."""
 
+import json
+
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 import pytest
@@ -8,6 +11,8 @@ import torch
 from kpgen.datasets.augment import AugmentConfig
 from kpgen.datasets.ffb6d_input import FFB6DDataset, InputConfig, build_inputs, collate, map_size
 from kpgen.datasets.shards import FORMAT, FORMAT_VERSION, Sample, write_manifest, write_shard
+from kpgen.geometry import backproject
+from conftest import LMO, asset
 
 H, W = 480, 640
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
@@ -186,10 +191,27 @@ def test_fusion_with_pixels_without_depth():
     _check_fusion(sample, build_inputs(sample, OBJECTS, cfg, rng=2), cfg)
 
 
-def _check_fusion(sample, inputs, cfg):
-    import cv2
-    from kpgen.geometry import backproject
+def test_indices_on_the_real_lmo_frame_with_its_holes():
+    """The real Kinect frame of LM-O, holes left in (about 20% of the pixels have no depth)."""
+    scene = asset(LMO / "test" / "000002")
+    camera = json.loads((scene / "scene_camera.json").read_text())["3"]
+    depth = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_ANYDEPTH)
+    rgb = cv2.cvtColor(cv2.imread(str(scene / "rgb" / "000003.png")), cv2.COLOR_BGR2RGB)
+    mm = np.rint(depth * camera["depth_scale"]).astype(np.uint16)
+    assert 0.05 < (mm == 0).mean() < 0.5
+    sample = Sample(rgb=rgb, depth=mm, depth_filled=mm, instance=np.zeros(mm.shape, np.uint8),
+                    K=np.reshape(camera["cam_K"], (3, 3)).astype(np.float32), obj_id=np.zeros(0, np.int16),
+                    pose=np.zeros((0, 3, 4), np.float32), visib_fract=np.zeros(0, np.float32),
+                    bbox_visib=np.zeros((0, 4), np.int32))
+    cfg = InputConfig()
+    x = build_inputs(sample, [], cfg, rng=0)
+    for i in range(cfg.n_stages):
+        _brute_knn_check(x["xyz"][i], x["xyz"][i], x["neighbors"][i], 16)
+        _brute_knn_check(x["xyz"][i], x["xyz"][i + 1], x["up"][i], 1)
+    _check_fusion(sample, x, cfg)
 
+
+def _check_fusion(sample, inputs, cfg):
     xyz_map = backproject(sample.depth_filled.astype(np.float32) * np.float32(0.001), sample.K.astype(np.float64))
     for key, fusions in (("enc", cfg.enc_fusions), ("dec", cfg.dec_fusions)):
         for (stride, stage), r2p, p2r in zip(fusions, inputs["r2p_" + key], inputs["p2r_" + key]):
@@ -299,8 +321,6 @@ def _same(a, b):
 
 
 def test_seeding_and_augmentation(dataset_folder, tmp_path):
-    import cv2
-
     bg = tmp_path / "bg"
     bg.mkdir()
     cv2.imwrite(str(bg / "a.png"), np.full((50, 70, 3), (10, 200, 30), np.uint8))
