@@ -43,8 +43,8 @@ class CameraKNN:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if len(points) == 0:
             raise ValueError("CameraKNN needs at least one point")
-        if not (points[:, 2] > 0).all():
-            raise ValueError("CameraKNN: every point must lie in front of the camera (z > 0)")
+        if not (np.isfinite(points).all() and (points[:, 2] > 0).all()):
+            raise ValueError("CameraKNN: every point must be finite and in front of the camera (z > 0)")
         K = np.asarray(K, dtype=np.float64)
         self.camera = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
         self.per_block = float(per_block)
@@ -60,14 +60,17 @@ class CameraKNN:
         """(Q,k) int64 indices of the k points nearest in 3D to each query (Q,3) (z > 0), nearest
         first; with fewer than k points the nearest ones repeat (wrap)."""
         queries = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
-        if not (queries[:, 2] > 0).all():
-            raise ValueError("CameraKNN.query: every query must lie in front of the camera (z > 0)")
+        if not (np.isfinite(queries).all() and (queries[:, 2] > 0).all()):
+            raise ValueError("CameraKNN.query: every query must be finite and in front of the camera (z > 0)")
         return self._search(self.points, queries, k)
 
     def query_pixels(self, pixels: np.ndarray, k: int) -> np.ndarray:
         """(Q,k) int64 indices of the k points whose projections are nearest in the image plane
         to each pixel position (Q,2) (u, v), nearest first; wraps like `query`."""
-        return self._search(self.uv, np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 2), k)
+        pixels = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 2)
+        if not np.isfinite(pixels).all():
+            raise ValueError("CameraKNN.query_pixels: every pixel position must be finite")
+        return self._search(self.uv, pixels, k)
 
     def _search(self, coords, queries, k):
         if k < 1:

@@ -87,8 +87,12 @@ def test_bad_input_is_refused():
         CameraKNN(np.zeros((0, 3)), K)
     with pytest.raises(ValueError, match="in front of the camera"):
         CameraKNN(np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 0.0]]), K)
+    with pytest.raises(ValueError, match="finite"):
+        CameraKNN(np.array([[0.0, 0.0, 1.0], [np.nan, 0.0, 1.0]]), K)
     knn = CameraKNN(np.array([[0.0, 0.0, 1.0]]), K)
     with pytest.raises(ValueError, match="in front of the camera"):
         knn.query(np.array([[0.0, 0.0, -1.0]]), 1)
+    with pytest.raises(ValueError, match="finite"):
+        knn.query_pixels(np.array([[np.inf, 3.0]]), 1)
     with pytest.raises(ValueError, match="k must be"):
         knn.query(np.array([[0.0, 0.0, 1.0]]), 0)
