@@ -34,6 +34,9 @@ keypoints_cam     float32 (M,n_kp,3)              keypoints in the camera frame,
 center_cam        float32 (M,3)                   centres in the camera frame, metres
 K                 float32 (3,3)                   intrinsics
 index, seed       int64 ()                        the item's index, the sample's generation seed
+xyz_maps          list of float32 (H_s,W_s,3)     only with ``InputConfig.xyz_maps``: the XYZ map
+                                                  (m, 0 without depth) of each stride of
+                                                  ``InputConfig.map_strides``, see "Fusion"
 ================  ==============================  ==================================================
 
 Fusion. A fusion pairs a CNN feature map of stride ``s`` (size H_s x W_s with
@@ -95,7 +98,9 @@ class InputConfig:
     before `normals_from_depth` (0 = none); normal_filter_depth_m: its range sigma in metres;
     normal_filter_sigma_px: its spatial sigma. The filter is for normals only: xyz stays the
     unfiltered depth's. It removes the millimetre quantisation noise of uint16 depth, which
-    alone tilts central-difference normals by about 6 degrees (median) at 1 m.
+    alone tilts central-difference normals by about 6 degrees (median) at 1 m. xyz_maps: also
+    return the XYZ map of every CNN stride (field ``xyz_maps``; for inspection, the network
+    does not read them).
     """
 
     n_points: int = 12288
@@ -109,6 +114,7 @@ class InputConfig:
     normal_filter_px: int = 7
     normal_filter_depth_m: float = 0.01
     normal_filter_sigma_px: float = 3.0
+    xyz_maps: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "enc_fusions", tuple((int(s), int(p)) for s, p in self.enc_fusions))
@@ -131,6 +137,11 @@ class InputConfig:
         for _ in range(self.n_stages):
             sizes.append(sizes[-1] // self.sub_sampling)
         return sizes
+
+    @property
+    def map_strides(self) -> tuple:
+        """The distinct CNN strides of all fusions, ascending."""
+        return tuple(sorted({s for s, _ in self.enc_fusions + self.dec_fusions}))
 
     @property
     def enc_strides(self) -> tuple:
@@ -199,6 +210,12 @@ class CNNMap:
         self.valid, self.invalid = np.flatnonzero(ok), np.flatnonzero(~ok)
         self.xyz = backproject_pixels(depth, K, *self.source_pixel(self.valid))  # (V,3) float64
         self.knn = CameraKNN(self.xyz, K) if len(self.valid) else None
+
+    def image(self) -> np.ndarray:
+        """The XYZ map, float32 (H_s,W_s,3) metres, 0 at pixels without depth."""
+        out = np.zeros((self.shape[0] * self.shape[1], 3), np.float32)
+        out[self.valid] = self.xyz
+        return out.reshape(*self.shape, 3)
 
     def source_pixel(self, index: np.ndarray) -> tuple:
         """(rows, cols) in the full image of the map pixels with flat indices ``index``."""
@@ -290,7 +307,7 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
     timer.lap("knn")
 
     # -- fusion indices ----------------------------------------------------------------
-    maps = {stride: CNNMap(depth, K, stride) for stride in {s for s, _ in config.enc_fusions + config.dec_fusions}}
+    maps = {stride: CNNMap(depth, K, stride) for stride in config.map_strides}
     enc = [maps[s].fusion_indices(xyz[p], stage_knn[p], k) for s, p in config.enc_fusions]
     dec = [maps[s].fusion_indices(xyz[p], stage_knn[p], k) for s, p in config.dec_fusions]
     timer.lap("fusion")
@@ -329,6 +346,7 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
         "obj_id": obj_id, "pose": pose.astype(np.float32), "keypoints_cam": kp_cam32,
         "center_cam": cen_cam32, "K": K.astype(np.float32),
         "index": np.int64(-1), "seed": np.int64(getattr(sample, "seed", -1)),
+        **({"xyz_maps": [maps[s].image() for s in config.map_strides]} if config.xyz_maps else {}),
     }
 
 

@@ -191,6 +191,20 @@ def test_fusion_with_pixels_without_depth():
     _check_fusion(sample, build_inputs(sample, OBJECTS, cfg, rng=2), cfg)
 
 
+def test_xyz_maps_are_the_nearest_resized_backprojection(scene, inputs):
+    assert "xyz_maps" not in inputs  # opt-in only
+    sample = analytic_scene(5, plane=False)[0]  # pixels without depth too
+    cfg = InputConfig(n_points=4096, xyz_maps=True)
+    maps = build_inputs(sample, OBJECTS, cfg, rng=2)["xyz_maps"]
+    full = backproject(sample.depth_filled.astype(np.float32) * np.float32(0.001), sample.K.astype(np.float64))
+    assert cfg.map_strides == (2, 4, 8) and len(maps) == 3
+    for stride, xyz_map in zip(cfg.map_strides, maps):
+        hs, ws = map_size(H, W, stride)
+        expected = cv2.resize(full, (ws, hs), interpolation=cv2.INTER_NEAREST).astype(np.float32)
+        assert xyz_map.shape == (hs, ws, 3) and xyz_map.dtype == np.float32
+        np.testing.assert_array_equal(xyz_map, expected)
+
+
 def test_indices_on_the_real_lmo_frame_with_its_holes():
     """The real Kinect frame of LM-O, holes left in (about 20% of the pixels have no depth)."""
     scene = asset(LMO / "test" / "000002")
