@@ -220,7 +220,7 @@ def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool 
             train_set.set_epoch(epoch)
             order = epoch_order(len(train_set), config.seed, epoch, ctx)
             done_in_epoch = state["step"] - epoch * steps_per_epoch
-            loader = _loader(train_set, order[done_in_epoch * config.batch_size:], config)
+            loader = _loader(train_set, order[done_in_epoch * config.batch_size:], config, ctx.device)
             model.train()
             for batch in loader:
                 try:
@@ -291,13 +291,15 @@ def _augment():
     return AugmentConfig()
 
 
-def _loader(dataset, indices, config: TrainConfig):
-    """Batches of ``indices`` in order. The loader gets a generator of its own: a default one
+def _loader(dataset, indices, config: TrainConfig, device: torch.device):
+    """Batches of ``indices`` in order, in pinned memory for a CUDA ``device`` (so that the
+    non-blocking copies overlap). The loader gets a generator of its own: a default one
     would draw its workers' seed from the global RNG, which the checkpoints restore, and a
     resumed run would then drift from an uninterrupted one."""
     return torch.utils.data.DataLoader(
         torch.utils.data.Subset(dataset, indices), batch_size=config.batch_size, shuffle=False,
         num_workers=config.workers, collate_fn=collate, drop_last=False, persistent_workers=False,
+        pin_memory=device.type == "cuda",
         multiprocessing_context="spawn" if config.workers else None,
         generator=torch.Generator().manual_seed(config.seed))
 
@@ -327,7 +329,7 @@ def validate(model, dataset, config: TrainConfig, weights, ctx, amp) -> dict:
     """Mean losses over the validation set (all ranks see all of it)."""
     model.eval()
     totals, count = {}, 0
-    for batch in _loader(dataset, list(range(len(dataset))), config):
+    for batch in _loader(dataset, list(range(len(dataset))), config, ctx.device):
         batch, outputs = _forward(model, batch, ctx.device, amp)
         losses = ffb6d_loss(outputs, batch["labels"], batch["keypoint_offset"], batch["center_offset"], weights)
         n = batch["labels"].shape[0]
