@@ -4,9 +4,9 @@ Every point set of the FFB6D input pipeline (the sampled points, the pixels of t
 XYZ maps) lies in front of one camera, so it can be bucketed by the square image block each
 point projects into. Queries are grouped by the block they project into (or the nearest block,
 when they project outside the grid); a group gathers the points of the blocks within ``reach``
-rings of its own block, nearest rings first, and each query takes its k nearest among them. A
-query is done when the bound below proves that no point outside the gathered region is nearer
-than its k-th; the group's other queries retry with one more ring.
+rings of its own block, and each query takes its k nearest among them. A query is done when the
+bound below proves that no point outside the gathered region is nearer than its k-th (or when
+every point is gathered); the group's other queries retry with twice the rings.
 
 The bound. Write x = ((u - cx) / fx, (v - cy) / fy) for the normalised image coordinates of a
 point and d = (x, 1) for its viewing ray. A point P lies on its ray, so a query Q at depth z_Q
@@ -47,7 +47,11 @@ class CameraKNN:
             raise ValueError("CameraKNN: every point must be finite and in front of the camera (z > 0)")
         K = np.asarray(K, dtype=np.float64)
         self.camera = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        if not (np.isfinite(self.camera).all() and (self.camera[:2] > 0).all()):
+            raise ValueError("CameraKNN: K needs finite intrinsics with positive focal lengths")
         self.per_block = float(per_block)
+        if not (np.isfinite(self.per_block) and self.per_block > 0):
+            raise ValueError("CameraKNN: per_block must be a positive number")
         uv, origin, block, nbu, nbv = _grid(points, self.camera, self.per_block)
         self.grid = (origin, block, nbu, nbv)
         self.order, self.start = _sort_by_block(uv, *self.grid)
@@ -123,22 +127,20 @@ def _sort_by_block(uv, origin, block, nbu, nbv):
 
 @numba.njit(cache=True)
 def _gather(coords, start, nbu, nbv, bu, bv, rings, xs, ys, zs, which):
-    """Copy the points of the blocks within ``rings`` of block (bu, bv), nearest rings first,
-    into xs, ys, zs (N,) (zs untouched for 2-column coords) and their rows into ``which``;
-    returns how many."""
+    """Copy the points of the blocks within ``rings`` of block (bu, bv), row by row (a row of
+    blocks is one run of the sorted points) from the middle row outwards, into xs, ys, zs (N,)
+    (zs untouched for 2-column coords) and their rows into ``which``; returns how many."""
+    u0, u1 = max(bu - rings, 0), min(bu + rings, nbu - 1)
     c = 0
-    for ring in range(rings + 1):
-        for rv in range(max(bv - ring, 0), min(bv + ring, nbv - 1) + 1):
-            step = 1 if rv == bv - ring or rv == bv + ring else 2 * ring
-            for ru in range(bu - ring, bu + ring + 1, step):
-                if 0 <= ru < nbu:
-                    b = rv * nbu + ru
-                    for j in range(start[b], start[b + 1]):
-                        xs[c], ys[c] = coords[j, 0], coords[j, 1]
-                        if coords.shape[1] == 3:
-                            zs[c] = coords[j, 2]
-                        which[c] = j
-                        c += 1
+    for step in range(2 * rings + 1):  # rows bv, bv + 1, bv - 1, bv + 2, ...
+        rv = bv + (step + 1) // 2 if step % 2 else bv - step // 2
+        if 0 <= rv < nbv and u0 <= u1:
+            for j in range(start[rv * nbu + u0], start[rv * nbu + u1 + 1]):
+                xs[c], ys[c] = coords[j, 0], coords[j, 1]
+                if coords.shape[1] == 3:
+                    zs[c] = coords[j, 2]
+                which[c] = j
+                c += 1
     return c
 
 
@@ -180,7 +182,7 @@ def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera,
         while n_pending > 0:
             c = _gather(coords, start, nbu, nbv, bu, bv, rings, xs, ys, zs, which)
             u0, u1, v0, v1 = bu - rings, bu + rings, bv - rings, bv + rings
-            whole = u0 <= 0 and v0 <= 0 and u1 >= nbu - 1 and v1 >= nbv - 1
+            whole = c == n  # every point gathered: nothing is left to bound
             kept = 0
             for t in range(n_pending):
                 q = pending[t]
@@ -222,7 +224,9 @@ def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera,
                     gap = min(gap, fv - v0)
                 if v1 < nbv - 1:
                     gap = min(gap, v1 + 1 - fv)
-                delta = max(gap, 0.0) * block * per_px
+                # less a slack far above the rounding error of pixel positions this large
+                slack = 1e-12 * (abs(query_uv[q, 0]) + abs(query_uv[q, 1]) + abs(origin[0]) + abs(origin[1]) + block)
+                delta = max(gap * block - slack, 0.0) * per_px
                 bound = (depth[q] * delta) ** 2 / (1.0 + (radius[q] + delta) ** 2) if in_3d else delta * delta
                 if whole or best_d[k - 1] <= bound:
                     for slot in range(k):
@@ -231,5 +235,5 @@ def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera,
                     pending[kept] = q
                     kept += 1
             n_pending = kept
-            rings += 1
+            rings *= 2  # doubling keeps far searches (sparse or clustered points) near linear
     return out

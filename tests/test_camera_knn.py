@@ -63,6 +63,18 @@ def test_queries_far_from_the_points_in_the_image_and_in_depth():
         assert_exact(queries, points, CameraKNN(points, K).query(queries, k), k)
 
 
+def test_two_clusters_far_apart_in_the_image():
+    rng = np.random.default_rng(4)
+    left = backprojected(K, steps, 300, rng, u_range=(0, 5), v_range=(0, 480))
+    right = backprojected(K, steps, 300, rng, u_range=(635, 640), v_range=(0, 480))
+    points = np.vstack([left, right])
+    queries = backprojected(K, lambda u, v: np.full_like(u, 0.2), 400, rng, u_range=(200, 440))
+    for per_block in (0.05, 2.0):  # many empty blocks between the clusters, or few
+        knn = CameraKNN(points, K, per_block)
+        for k in (1, 16):
+            assert_exact(queries, points, knn.query(queries, k), k)
+
+
 def test_duplicate_points_and_self_queries():
     rng = np.random.default_rng(2)
     points = np.repeat(backprojected(K, steps, 300, rng), 3, axis=0)  # every point three times
@@ -89,6 +101,11 @@ def test_bad_input_is_refused():
         CameraKNN(np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 0.0]]), K)
     with pytest.raises(ValueError, match="finite"):
         CameraKNN(np.array([[0.0, 0.0, 1.0], [np.nan, 0.0, 1.0]]), K)
+    for bad_K in (np.diag([-500.0, 500.0, 1.0]), np.diag([500.0, np.nan, 1.0])):
+        with pytest.raises(ValueError, match="positive focal lengths"):
+            CameraKNN(np.array([[0.0, 0.0, 1.0]]), bad_K)
+    with pytest.raises(ValueError, match="per_block"):
+        CameraKNN(np.array([[0.0, 0.0, 1.0]]), K, per_block=0.0)
     knn = CameraKNN(np.array([[0.0, 0.0, 1.0]]), K)
     with pytest.raises(ValueError, match="in front of the camera"):
         knn.query(np.array([[0.0, 0.0, -1.0]]), 1)
