@@ -15,14 +15,19 @@ is at least as far from P as from that ray:
     |Q - P| >= |Q| sin(angle(d_Q, d_P)) = z_Q |d_Q x d_P| / |d_P| >= z_Q delta / sqrt(1 + (r_Q + delta)^2)
 
 with delta = |x_Q - x_P| (the first two components of d_Q x d_P) and r_Q = |x_Q| (so |x_P| <=
-r_Q + delta). The right-hand side grows with delta, and a point whose pixel is g pixels (in u
-or v) from Q's projection has delta >= g / max(fx, fy). For distances in the image plane the
-bound is g itself.
+r_Q + delta). The right-hand side grows with delta, and a point whose pixel is g pixels in u
+(in v) from Q's projection has delta >= g / fx (g / fy). For distances in the image plane the
+bound is g itself. Rounding: every bound is shrunk by a relative 1e-9 and the pixel gap by an
+absolute 1e-12 times the pixel coordinates' size, far above the rounding error of either.
 
 `CameraKNN.query` answers 3D queries, `CameraKNN.query_pixels` image-plane ones, in compiled
 (numba) loops on one core; the results equal brute force up to the order of equally distant
-points.
+points. The search is fast when the queries lie near the points' surface, as every query of the
+FFB6D pipeline does; a query far in front of or behind that surface is bounded only loosely and
+may end up comparing itself with every point.
 """
+
+import operator
 
 import numba
 import numpy as np
@@ -35,8 +40,8 @@ class CameraKNN:
     bucketed by image block for exact k-NN queries.
 
     per_block: mean points per block over the points' pixel bounding box (blocks are square, at
-    least a pixel, at most 1024 to a side); smaller blocks waste fewer distance tests, larger
-    ones less bookkeeping.
+    least a pixel, about 1024 at most along a side of the grid); smaller blocks waste fewer
+    distance tests, larger ones less bookkeeping.
     """
 
     def __init__(self, points: np.ndarray, K: np.ndarray, per_block: float = 2.0):
@@ -77,11 +82,13 @@ class CameraKNN:
         return self._search(self.uv, pixels, k)
 
     def _search(self, coords, queries, k):
+        k = operator.index(k)
         if k < 1:
             raise ValueError("k must be at least 1")
         kk = min(k, len(self.points))
-        # rings enough that the first gathered region holds about 2k points
+        # rings enough that the first gathered region holds about 2k points (no more than the grid)
         reach = max(1, int(np.ceil((np.sqrt(2.0 * kk / self.per_block) - 1.0) / 2.0)))
+        reach = min(reach, max(self.grid[2], self.grid[3]))
         found = _search_by_block(coords, self.start, *self.grid, queries, kk, self.camera, reach)
         idx = self.order[found]
         return idx if kk == k else idx[:, np.arange(k) % kk]
@@ -145,6 +152,27 @@ def _gather(coords, start, nbu, nbv, bu, bv, rings, xs, ys, zs, which):
 
 
 @numba.njit(cache=True)
+def _outside_bound_sq(u, v, origin_u, origin_v, block, nbu, nbv, bu, bv, rings, per_px_u, per_px_v, z, r, in_3d):
+    """Squared lower bound (module docstring) on the distance from a query projecting to pixel
+    (u, v), at depth z with ray radius r (3D; ignored for image-plane distance), to every point
+    outside the blocks within ``rings`` of block (bu, bv). Scalars only: cheap to call."""
+    slack = 1e-12 * (abs(u) + abs(v) + abs(origin_u) + abs(origin_v) + block)  # pixels, for rounding
+    fu, fv = (u - origin_u) / block, (v - origin_v) / block  # block units
+    delta = np.inf  # normalised image-plane distance to the nearest point outside
+    if bu - rings > 0:
+        delta = min(delta, max((fu - (bu - rings)) * block - slack, 0.0) * per_px_u)
+    if bu + rings < nbu - 1:
+        delta = min(delta, max((bu + rings + 1 - fu) * block - slack, 0.0) * per_px_u)
+    if bv - rings > 0:
+        delta = min(delta, max((fv - (bv - rings)) * block - slack, 0.0) * per_px_v)
+    if bv + rings < nbv - 1:
+        delta = min(delta, max((bv + rings + 1 - fv) * block - slack, 0.0) * per_px_v)
+    if delta == np.inf:  # no block outside
+        return np.inf
+    return (z * delta) ** 2 / (1.0 + (r + delta) ** 2) if in_3d else delta * delta
+
+
+@numba.njit(cache=True)
 def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera, reach):
     """(Q,k) rows of ``coords`` (sorted by block) nearest to each query, nearest first.
 
@@ -154,7 +182,7 @@ def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera,
     """
     n_queries, dims = queries.shape
     in_3d = dims == 3
-    per_px = _SAFETY / max(camera[0], camera[1]) if in_3d else _SAFETY
+    per_px_u, per_px_v = (_SAFETY / camera[0], _SAFETY / camera[1]) if in_3d else (_SAFETY, _SAFETY)
     query_uv, depth, radius = np.empty((n_queries, 2)), np.ones(n_queries), np.zeros(n_queries)
     for q in range(n_queries):
         if in_3d:
@@ -181,20 +209,19 @@ def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera,
         rings = reach
         while n_pending > 0:
             c = _gather(coords, start, nbu, nbv, bu, bv, rings, xs, ys, zs, which)
-            u0, u1, v0, v1 = bu - rings, bu + rings, bv - rings, bv + rings
             whole = c == n  # every point gathered: nothing is left to bound
             kept = 0
             for t in range(n_pending):
                 q = pending[t]
                 # the k nearest gathered points: squared distances ascending in best_d, their
                 # gathered positions in best_j (inf / 0 while fewer than k are gathered)
-                qx, qy, qz = queries[q, 0], queries[q, 1], queries[q, 2] if in_3d else 0.0
+                qx, qy, qz = queries[q, 0], queries[q, 1], (queries[q, 2] if in_3d else 0.0)
                 for i in range(c):
                     dx, dy, dz = xs[i] - qx, ys[i] - qy, zs[i] - qz
                     dist[i] = dx * dx + dy * dy + dz * dz
                 for slot in range(k):
                     best_d[slot], best_j[slot] = np.inf, 0
-                if k == 1:
+                if k == 1:  # a plain minimum, the common case, without the insertion below
                     for i in range(c):
                         if dist[i] < best_d[0]:
                             best_d[0], best_j[0] = dist[i], i
@@ -213,22 +240,9 @@ def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera,
                             best_d[slot], best_j[slot] = best_d[slot - 1], best_j[slot - 1]
                             slot -= 1
                         best_d[slot], best_j[slot] = d, i
-                # block units from the query to the nearest block outside the region
-                fu, fv = (query_uv[q, 0] - origin[0]) / block, (query_uv[q, 1] - origin[1]) / block
-                gap = np.inf
-                if u0 > 0:
-                    gap = min(gap, fu - u0)
-                if u1 < nbu - 1:
-                    gap = min(gap, u1 + 1 - fu)
-                if v0 > 0:
-                    gap = min(gap, fv - v0)
-                if v1 < nbv - 1:
-                    gap = min(gap, v1 + 1 - fv)
-                # less a slack far above the rounding error of pixel positions this large
-                slack = 1e-12 * (abs(query_uv[q, 0]) + abs(query_uv[q, 1]) + abs(origin[0]) + abs(origin[1]) + block)
-                delta = max(gap * block - slack, 0.0) * per_px
-                bound = (depth[q] * delta) ** 2 / (1.0 + (radius[q] + delta) ** 2) if in_3d else delta * delta
-                if whole or best_d[k - 1] <= bound:
+                bound = _outside_bound_sq(query_uv[q, 0], query_uv[q, 1], origin[0], origin[1], block, nbu, nbv,
+                                          bu, bv, rings, per_px_u, per_px_v, depth[q], radius[q], in_3d)
+                if whole or (c >= k and best_d[k - 1] <= bound):
                     for slot in range(k):
                         out[q, slot] = which[best_j[slot]]
                 else:

@@ -7,6 +7,7 @@ from kpgen.datasets.camera_knn import CameraKNN
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
 WIDE = np.array([[160.0, 0.0, 320.0], [0.0, 160.0, 240.0], [0.0, 0.0, 1.0]])  # about 126 degrees across
+ANAMORPHIC = np.array([[300.0, 0.0, 100.0], [0.0, 900.0, 400.0], [0.0, 0.0, 1.0]])  # fx != fy, off-centre
 
 
 def backprojected(K, depth_of, count, rng, u_range=(0, 640), v_range=(0, 480)):
@@ -38,7 +39,7 @@ def assert_exact(queries, points, idx, k):
         assert all(len(set(row)) == k for row in idx.tolist())  # no point twice
 
 
-@pytest.mark.parametrize("camera", [K, WIDE], ids=["linemod", "wide"])
+@pytest.mark.parametrize("camera", [K, WIDE, ANAMORPHIC], ids=["linemod", "wide", "anamorphic"])
 @pytest.mark.parametrize("n_points", [3, 40, 700, 5000])
 @pytest.mark.parametrize("k", [1, 16])
 def test_equals_brute_force(camera, n_points, k):
@@ -73,6 +74,17 @@ def test_two_clusters_far_apart_in_the_image():
         knn = CameraKNN(points, K, per_block)
         for k in (1, 16):
             assert_exact(queries, points, knn.query(queries, k), k)
+
+
+def test_k_distinct_points_even_when_every_distance_ties():
+    """A query so far away that all distances round to one value and the bound overflows, in
+    front of a nearly empty part of the image (a cluster in one corner, two points elsewhere)."""
+    rng = np.random.default_rng(5)
+    points = np.vstack([backprojected(K, steps, 498, rng, (0, 100), (0, 100)),
+                        backprojected(K, steps, 2, rng, (300, 320), (240, 250))])
+    query = backprojected(K, lambda u, v: np.full_like(u, 1e160), 1, rng, (310, 311), (245, 246))
+    idx = CameraKNN(points, K).query(query, 16)
+    assert len(set(idx[0].tolist())) == 16
 
 
 def test_duplicate_points_and_self_queries():
