@@ -95,10 +95,11 @@ def backproject_pixels(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols:
     return np.column_stack([z * x, z * y, z])
 
 
-def _ray_coordinates(K: np.ndarray, cols: np.ndarray, rows: np.ndarray) -> tuple:
-    """Normalised image coordinates x' = (u - cx) / fx (cols) and y' = (v - cy) / fy (rows), float64."""
-    return ((np.asarray(cols).astype(np.float32) - K[0, 2]) / K[0, 0],
-            (np.asarray(rows).astype(np.float32) - K[1, 2]) / K[1, 1])
+def _ray_coordinates(K: np.ndarray, cols: np.ndarray, rows: np.ndarray, dtype=np.float64) -> tuple:
+    """Normalised image coordinates x' = (u - cx) / fx (cols) and y' = (v - cy) / fy (rows), in
+    ``dtype`` (pixel indices are taken as float32 first, as every caller always did)."""
+    return ((np.asarray(cols).astype(np.float32) - dtype(K[0, 2])) / dtype(K[0, 0]),
+            (np.asarray(rows).astype(np.float32) - dtype(K[1, 2])) / dtype(K[1, 1]))
 
 
 def normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -146,9 +147,7 @@ def normals_at(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndar
 def _unit_normals(K, cols, rows, z, gu, gv, complete):
     """Unit normal components (x, y, z) from the depth z, its pixel derivatives gu = fx dz/du and
     gv = fy dz/dv, and where the derivatives are ``complete``; pixels (cols, rows) broadcast."""
-    fx, fy = np.float32(K[0, 0]), np.float32(K[1, 1])
-    x = (np.asarray(cols).astype(np.float32) - np.float32(K[0, 2])) / fx
-    y = (np.asarray(rows).astype(np.float32) - np.float32(K[1, 2])) / fy
+    x, y = _ray_coordinates(K, cols, rows, np.float32)
     nz = -(z + gu * x + gv * y)
     nx = np.where(complete, gu, -x)
     ny = np.where(complete, gv, -y)
