@@ -62,9 +62,6 @@ class CameraKNN:
         self.order, self.start = _sort_by_block(uv, *self.grid)
         self.points, self.uv = points[self.order], uv[self.order]  # block by block
 
-    def __len__(self) -> int:
-        return len(self.points)
-
     def query(self, queries: np.ndarray, k: int) -> np.ndarray:
         """(Q,k) int64 indices of the k points nearest in 3D to each query (Q,3) (z > 0), nearest
         first; with fewer than k points the nearest ones repeat (wrap)."""
