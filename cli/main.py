@@ -4,25 +4,36 @@ A user's mistake (a `KpgenError`) is printed as one line on stderr with exit sta
 """
 
 import json
+import signal
 import sys
 from pathlib import Path
 
 import click
 
-from kpgen.errors import InputError, KpgenError
+from kpgen.errors import InputError, Interrupted, KpgenError, raise_on_sigterm, signal_of
 
 ERROR_EXIT = 2
 
 
 class _Group(click.Group):
-    """A click group that turns `KpgenError` into one line and a non-zero exit."""
+    """A click group that turns `KpgenError` into one line and a non-zero exit, and Ctrl-C
+    or SIGTERM (after the job's own cleanup) into one line and exit status 128 + signal."""
 
     def invoke(self, ctx):
+        raise_on_sigterm()
         try:
             return super().invoke(ctx)
+        except Interrupted as stop:
+            click.echo(f"kpgen: interrupted: {stop}", err=True)
+            ctx.exit(128 + stop.signum)
         except KpgenError as error:
             click.echo(f"kpgen: error: {error}", err=True)
             ctx.exit(ERROR_EXIT)
+        except KeyboardInterrupt as stop:
+            signum = signal_of(stop)
+            click.echo(f"kpgen: interrupted by {signal.Signals(signum).name}: stopped cleanly, nothing "
+                       f"half-written was left; run the same command again to continue", err=True)
+            ctx.exit(128 + signum)
 
 
 @click.group(cls=_Group)

@@ -147,6 +147,10 @@ def write_shard(path, samples: list, compression_level: int = 1) -> dict:
     return writer.close()
 
 
+class UnreadableSample(InputError):
+    """A sample whose stored bytes cannot be decoded (a truncated or damaged shard)."""
+
+
 class ShardReader:
     """Reads samples of one shard; opens the HDF5 file lazily (one handle per process)."""
 
@@ -172,13 +176,19 @@ class ShardReader:
         return self.read(i)
 
     def read(self, i: int, skip=()) -> Sample:
-        """Sample ``i``; the image fields named in ``skip`` are not read (None in the Sample)."""
+        """Sample ``i``; the image fields named in ``skip`` are not read (None in the Sample).
+        `InputError` naming the shard and the sample when its bytes cannot be decoded."""
         f = self._handle()
-        obj_id = f["obj_id"][i]
-        valid = obj_id >= 0
-        fields = {name: None if name in skip else f[name][i] for name in IMAGE_FIELDS}
-        fields.update({name: f[name][i][valid] for name in INSTANCE_FIELDS})
-        return Sample(K=f["K"][i], seed=int(f["seed"][i]), **fields)
+        try:
+            obj_id = f["obj_id"][i]
+            valid = obj_id >= 0
+            fields = {name: None if name in skip else f[name][i] for name in IMAGE_FIELDS}
+            fields.update({name: f[name][i][valid] for name in INSTANCE_FIELDS})
+            return Sample(K=f["K"][i], seed=int(f["seed"][i]), **fields)
+        except (OSError, KeyError, ValueError, RuntimeError, TypeError) as error:
+            # h5py reports damaged chunks and headers as any of these
+            raise UnreadableSample(f"sample {i} is unreadable ({type(error).__name__}: "
+                                   f"{str(error)[:160]}); the shard is damaged", self.path) from None
 
     def close(self):
         if self._file is not None:

@@ -1,5 +1,7 @@
 """User-facing errors: the CLI prints them as one line and exits non-zero, never a traceback."""
 
+import signal
+
 
 class KpgenError(Exception):
     """A problem the user can fix; the message says what it is."""
@@ -16,3 +18,42 @@ class InputError(KpgenError):
 
 class SetupError(KpgenError):
     """The machine lacks something kpgen needs (a GL platform, a system library)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived (what ``kill``, Slurm and Kubernetes send before they stop a job).
+
+    A KeyboardInterrupt, so that every cleanup written for Ctrl-C runs for it too.
+    """
+
+    signum = signal.SIGTERM
+
+
+class Interrupted(KpgenError):
+    """A job stopped by SIGINT or SIGTERM after cleaning up; the message says what was kept.
+    The CLI exits with 128 + the signal's number, as a shell does."""
+
+    def __init__(self, message: str, signum: int = signal.SIGINT):
+        self.signum = signum
+        super().__init__(message)
+
+
+def signal_of(interrupt: KeyboardInterrupt) -> int:
+    """The signal behind a KeyboardInterrupt: SIGTERM for `Terminated`, else SIGINT."""
+    return getattr(interrupt, "signum", signal.SIGINT)
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def raise_on_sigterm():
+    """From now on SIGTERM raises `Terminated` in this process's main thread."""
+    signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+def leave_signals_to_parent():
+    """For pool workers: ignore SIGINT and SIGTERM, which reach the whole process group; the
+    parent shuts the pool down and decides what is kept."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
