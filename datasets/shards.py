@@ -89,7 +89,15 @@ class ShardWriter:
         self.count = count
         self.tmp = self.path.with_name(self.path.name + ".tmp")
         self.max_instances = max(1, max_instances)
-        self._file = h5py.File(self.tmp, "w", libver="earliest")
+        self._file = None
+        try:
+            self._file = h5py.File(self.tmp, "w", libver="earliest")
+            self._create_datasets(count, height, width, compression_level)
+        except BaseException:
+            self.abort()
+            raise
+
+    def _create_datasets(self, count: int, height: int, width: int, compression_level: int):
         self._file.attrs["format"] = FORMAT
         self._file.attrs["format_version"] = FORMAT_VERSION
         options = {"compression": "gzip", "compression_opts": compression_level, "shuffle": True,
@@ -126,9 +134,12 @@ class ShardWriter:
         return entry
 
     def abort(self):
-        """Drop the unfinished shard."""
-        self._file.close()
-        self.tmp.unlink(missing_ok=True)
+        """Drop the unfinished shard (also when an interrupt left the HDF5 handle unclosable)."""
+        try:
+            if self._file is not None:
+                self._file.close()
+        finally:
+            self.tmp.unlink(missing_ok=True)
 
 
 def write_shard(path, samples: list, compression_level: int = 1) -> dict:
