@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from kpgen.errors import InputError, Interrupted, KpgenError, raise_on_sigterm, signal_of
+from kpgen.errors import InputError, Interrupted, KpgenError, handle_stop_signals, signal_of
 
 ERROR_EXIT = 2
 
@@ -20,7 +20,7 @@ class _Group(click.Group):
     or SIGTERM (after the job's own cleanup) into one line and exit status 128 + signal."""
 
     def invoke(self, ctx):
-        raise_on_sigterm()
+        handle_stop_signals()
         try:
             return super().invoke(ctx)
         except Interrupted as stop:

@@ -50,9 +50,11 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
     job = Job(library=library, out=out, num_scenes=num_scenes, settings=settings, seed=seed,
               shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, workers=workers, gl=gl)
     with tqdm(unit="scene", file=sys.stderr, desc="scenes") as bar:
-        summary = generate(job, progress=bar.update)
+        summary = generate(job, progress=bar.update, notify=lambda line: bar.write(f"kpgen: {line}", file=sys.stderr))
+    elsewhere = summary["shards_made_elsewhere"]
     click.echo(f"{out}: {summary['scenes_made']} scenes in {summary['shards_made']} new shards "
-               f"({summary['shards_already_done']} were already complete)")
+               f"({summary['shards_already_done']} were already complete"
+               + (f", {elsewhere} left to another process making them" if elsewhere else "") + ")")
 
 
 @click.command("fill-depth")

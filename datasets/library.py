@@ -72,13 +72,31 @@ def _entries(path: Path) -> list:
     return entries
 
 
+_ENTRY_TYPES = {"id": int, "name": str, "mesh": str, "units": str, "symmetric": bool}
+_REQUIRED = ("id", "name", "mesh")
+_UNITS = ("auto", "m", "mm")
+
+
 def _object(path: Path, entry) -> LibraryObject:
-    try:
-        obj = LibraryObject(id=int(entry["id"]), name=str(entry["name"]),
-                            mesh=(path.parent / entry["mesh"]).resolve(),
-                            units=str(entry.get("units", "auto")), symmetric=bool(entry.get("symmetric", False)))
-    except (KeyError, TypeError, ValueError) as error:
-        raise InputError(f"library entry {entry!r} needs id, name and mesh ({error})", path) from None
+    where = f"library entry {entry.get('name', entry) if isinstance(entry, dict) else entry!r}"
+    if not isinstance(entry, dict):
+        raise InputError(f"{where} must be a table of id, name and mesh", path)
+    unknown = sorted(set(entry) - set(_ENTRY_TYPES))
+    if unknown:
+        raise InputError(f"{where}: unknown key {', '.join(map(repr, unknown))}; known: "
+                         f"{', '.join(_ENTRY_TYPES)}", path)
+    missing = [key for key in _REQUIRED if key not in entry]
+    if missing:
+        raise InputError(f"{where} needs {', '.join(missing)}", path)
+    for key, value in entry.items():
+        kind = _ENTRY_TYPES[key]
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise InputError(f"{where}: {key} must be {kind.__name__}, got {type(value).__name__} "
+                             f"{value!r}", path)
+    obj = LibraryObject(id=entry["id"], name=entry["name"], mesh=(path.parent / entry["mesh"]).resolve(),
+                        units=entry.get("units", "auto"), symmetric=entry.get("symmetric", False))
+    if obj.units not in _UNITS:
+        raise InputError(f"{where}: units must be one of {', '.join(_UNITS)}, got {obj.units!r}", path)
     if not 1 <= obj.id <= 255:
         raise InputError(f"object id {obj.id} is outside 1..255", path)
     if not obj.mesh.is_file():
@@ -86,10 +104,12 @@ def _object(path: Path, entry) -> LibraryObject:
     return obj
 
 
-def existing_keypoints(obj: LibraryObject, model, n: int, folders=()):
-    """(n,3) keypoints from ``kpgen select`` files next to the mesh (or in ``folders``), or
-    None when absent or made from another version of the mesh."""
-    stems = dict.fromkeys([obj.name, model.name])
+def existing_keypoints(obj: LibraryObject, model, n: int, folders=()) -> tuple:
+    """(points, source) for ``kpgen select`` files next to the mesh (or in ``folders``), named
+    by the library's name or by the mesh's own stem: points (n,3) float64 and the path they
+    came from; or (None, why there are none)."""
+    stems = list(dict.fromkeys([obj.name, obj.mesh.name.split(".")[0]]))
+    stale = None
     for folder in [obj.mesh.parent, *map(Path, folders)]:
         for stem in stems:
             points, record = folder / f"{stem}_{n}_kps.txt", folder / f"{stem}_keypoints.json"
@@ -97,24 +117,34 @@ def existing_keypoints(obj: LibraryObject, model, n: int, folders=()):
                 continue
             try:
                 sha = json.loads(record.read_text())["mesh"]["sha256"]
-            except (ValueError, KeyError):
+            except (OSError, ValueError, KeyError, TypeError):
+                stale = f"{record} is unreadable"
                 continue
             if sha == model.mesh_hash:
-                return read_points(points)
-    return None
+                return read_points(points), points
+            stale = f"{record} was made from another version of the mesh"
+    if stale:
+        return None, stale
+    names = " or ".join(f"{stem}_{n}_kps.txt" for stem in stems)
+    places = ", ".join(str(f) for f in [obj.mesh.parent, *map(Path, folders)])
+    return None, f"no {names} with its _keypoints.json in {places}"
 
 
-def library_entries(objects, n_keypoints: int = 8, renderer=None, cache_dir=None) -> list:
+def library_entries(objects, n_keypoints: int = 8, renderer=None, cache_dir=None, notify=None) -> list:
     """Manifest entries (id, name, mesh, mesh_sha256, units, diameter, keypoints, center,
-    corners, symmetric) for ``objects``; missing keypoints are computed with SIFT-FPS
-    (written to ``cache_dir`` when given)."""
+    corners, symmetric) for ``objects``; missing keypoints are computed with SIFT-FPS and,
+    with ``cache_dir``, written there and read back, so the entry holds exactly what the
+    files hold. ``notify(line)`` hears which keypoint files each object uses, or why it
+    selects anew."""
     from kpgen.render.sift_fps import JobSettings, run_job, write_result
 
+    notify = notify or (lambda line: None)
     entries = []
     for obj in objects:
         model = load_model(obj.mesh, units=obj.units, name=obj.name)
-        keypoints = existing_keypoints(obj, model, n_keypoints, [cache_dir] if cache_dir else [])
+        keypoints, source = existing_keypoints(obj, model, n_keypoints, [cache_dir] if cache_dir else [])
         if keypoints is None:
+            notify(f"{obj.name}: {source}; selecting {n_keypoints} SIFT-FPS keypoints")
             if renderer is None:
                 from kpgen.render.renderer import shared_renderer
 
@@ -124,6 +154,9 @@ def library_entries(objects, n_keypoints: int = 8, renderer=None, cache_dir=None
             if cache_dir is not None:
                 Path(cache_dir).mkdir(parents=True, exist_ok=True)
                 write_result(result, cache_dir)
+                keypoints, source = existing_keypoints(obj, model, n_keypoints, [cache_dir])
+        else:
+            notify(f"{obj.name}: keypoints from {source}")
         entries.append({
             "id": obj.id, "name": obj.name, "mesh": str(obj.mesh), "mesh_sha256": model.mesh_hash,
             "units": model.units, "diameter": model.diameter, "symmetric": obj.symmetric,

@@ -1,6 +1,7 @@
 """User-facing errors: the CLI prints them as one line and exits non-zero, never a traceback."""
 
 import signal
+import sys
 
 
 class KpgenError(Exception):
@@ -43,13 +44,36 @@ def signal_of(interrupt: KeyboardInterrupt) -> int:
     return getattr(interrupt, "signum", signal.SIGINT)
 
 
-def _raise_terminated(signum, frame):
-    raise Terminated()
+_received = []
 
 
-def raise_on_sigterm():
-    """From now on SIGTERM raises `Terminated` in this process's main thread."""
-    signal.signal(signal.SIGTERM, _raise_terminated)
+def _stop(signum, frame):
+    _received.append(signum)
+    raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def _quiet_about_swallowed_stops(unraisable):
+    """An interrupt swallowed in a finaliser is raised again by `raise_pending_stop`, so
+    Python need not print its traceback; anything else goes to the default hook."""
+    if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+        sys.__unraisablehook__(unraisable)
+
+
+def handle_stop_signals():
+    """From now on SIGINT raises KeyboardInterrupt and SIGTERM `Terminated` in this
+    process's main thread, and both are remembered for `raise_pending_stop`."""
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    sys.unraisablehook = _quiet_about_swallowed_stops
+
+
+def raise_pending_stop():
+    """Raise again a stop signal that arrived but was swallowed: Python ignores an exception
+    raised in a finaliser or weakref callback, and a signal can land in one. Long loops call
+    this at each unit of work."""
+    if _received:
+        signum = _received[-1]
+        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
 def leave_signals_to_parent():

@@ -21,8 +21,9 @@ _VERSIONED = ("numpy", "opencv-contrib-python-headless", "open3d", "pyrender", "
 
 
 def points_text(points: np.ndarray) -> str:
-    """(N,3) metres as N lines ``x y z``."""
-    return "".join(" ".join(f"{c:.9f}" for c in p) + "\n" for p in np.atleast_2d(points))
+    """(N,3) metres as N lines ``x y z``, each number in the shortest form that reads back as
+    the same float64, so that `read_points` returns exactly the points written."""
+    return "".join(" ".join(repr(float(c)) for c in p) + "\n" for p in np.atleast_2d(points))
 
 
 def read_points(path) -> np.ndarray:
@@ -92,7 +93,7 @@ def keypoint_files(name: str, model, selection, record: dict, picture_png: bytes
         f"{name}_fps_{n}_kps.txt": points_text(selection.baseline),
         f"{name}_corners.txt": points_text(model.corners),
         f"{name}_center.txt": points_text(model.center),
-        f"{name}_radius.txt": f"{model.radius:.9f}\n",
+        f"{name}_radius.txt": f"{float(model.radius)!r}\n",
         f"{name}_keypoints.json": json.dumps(record, indent=1) + "\n",
     }
     files = {k: v.encode() for k, v in files.items()}
@@ -116,19 +117,24 @@ def prepare_output_dir(path) -> Path:
 
 def write_all_or_nothing(folder: Path, files: dict):
     """Write ``files`` (name -> bytes) into ``folder``: each to a temporary name first, then
-    all renamed; on any failure the temporaries are removed and no file is half-written."""
+    all renamed; on any failure or interrupt the temporaries are removed, no file is
+    half-written and the files already there stay as they were."""
     temporaries = []
     try:
         for name, data in files.items():
             tmp = folder / f".{name}.tmp"
-            with open(tmp, "wb") as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
             temporaries.append((tmp, folder / name))
+            try:
+                with open(tmp, "wb") as handle:
+                    handle.write(data)
+                    handle.flush()
+                    os.fsync(handle.fileno())
+            except OSError as error:
+                raise InputError(f"cannot write keypoint file ({error.strerror or error}); the files "
+                                 f"there before are unchanged", folder / name) from None
         for tmp, final in temporaries:
             os.replace(tmp, final)
-    except OSError as error:
+    except BaseException:
         for tmp, _ in temporaries:
             tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write keypoint files ({error.strerror or error})", folder) from None
+        raise

@@ -3,9 +3,8 @@
 The algorithm is in `kpgen.select`; this module supplies it with rendered views.
 """
 
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -15,13 +14,14 @@ from scipy.spatial.transform import Rotation
 
 from kpgen.contact_sheet import contact_sheet
 from kpgen.detect import detect, inner_mask, make_detector
-from kpgen.errors import InputError, KpgenError
+from kpgen.errors import InputError, KpgenError, raise_pending_stop
 from kpgen.geometry import square_intrinsics
 from kpgen.keypoint_io import build_record, keypoint_files, write_all_or_nothing
 from kpgen.lift import SurfaceCaster
 from kpgen.mesh import load_model
 from kpgen.select import SelectSettings, View, holdout_report, lift_detections, select_keypoints
 from kpgen.timing import StageTimer
+from kpgen.workers import WorkerPool
 from kpgen.render.renderer import shared_renderer
 from kpgen.render.viewpoints import fibonacci_sphere, fill_distance, view_poses
 
@@ -99,6 +99,7 @@ def capture_views(renderer, model, poses, K, size: int, detector, margin_px: int
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = []
         for pose in poses:
+            raise_pending_stop()
             with timer("render"):
                 rgb, depth = renderer.render_colour([(model, pose)], K, size, size)
             pending.append(pool.submit(detect_view, pose, rgb, depth))
@@ -200,9 +201,9 @@ def run_batch(jobs, settings: JobSettings, out_dir, vis: bool, workers: int, gl:
         for path, name in jobs:
             yield run_and_write(path, settings, name, out_dir, vis, renderer=renderer)
         return
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with WorkerPool(workers) as pool:
         futures = [pool.submit(run_and_write, path, settings, name, out_dir, vis, gl)
                    for path, name in jobs]
         for future in as_completed(futures):
+            raise_pending_stop()
             yield future.result()
