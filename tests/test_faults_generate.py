@@ -388,3 +388,42 @@ def test_generate_on_a_full_disk_names_the_shard_and_continues(named_library, re
         assert all((out / s["file"]).is_file() for s in kept)
         grow()
         assert_resumes_to(generate_command(named_library, out), out, references["named"][0])
+
+
+# ---------------------------------------------------------------------------- bad library files
+
+BAD_ENTRIES = [  # (TOML of the one entry, words the message must hold)
+    ('id = 1\nname = "box"\nmesh = "box.glb"\ncolour = "red"\n', ["unknown key", "'colour'"]),
+    ('id = "1"\nname = "box"\nmesh = "box.glb"\n', ["id must be int", "str"]),
+    ('id = 1.0\nname = "box"\nmesh = "box.glb"\n', ["id must be int", "float"]),
+    ('id = true\nname = "box"\nmesh = "box.glb"\n', ["id must be int", "bool"]),
+    ('id = 1\nname = "box"\nmesh = "box.glb"\nsymmetric = "yes"\n', ["symmetric must be bool"]),
+    ('id = 1\nname = "box"\nmesh = "box.glb"\nunits = "cm"\n', ["units must be one of", "'cm'"]),
+    ('id = 1\nname = "box"\n', ["needs mesh"]),
+    ('id = 300\nname = "box"\nmesh = "box.glb"\n', ["outside 1..255"]),
+]
+
+
+@pytest.mark.parametrize("entry, words", BAD_ENTRIES, ids=[w[0] for _, w in BAD_ENTRIES])
+def test_a_bad_library_entry_is_named(entry, words, fresh_library, tmp_path):
+    from kpgen.datasets.library import read_library
+    from kpgen.errors import InputError
+
+    path = tmp_path / "objects.toml"
+    shutil.copy(fresh_library / "box.glb", tmp_path / "box.glb")
+    path.write_text("[[object]]\n" + entry)
+    with pytest.raises(InputError) as error:
+        read_library(path)
+    assert str(path) in str(error.value) and all(w in str(error.value) for w in words), error.value
+
+
+def test_a_bad_library_fails_in_one_line_before_any_work(fresh_library, tmp_path):
+    path = tmp_path / "objects.toml"
+    path.write_text('[[object]]\nid = "one"\nname = "box"\nmesh = "box.glb"\n')
+    (tmp_path / "scenes.toml").write_text(SCENES_TOML)
+    out = tmp_path / "ds"
+    result = run(generate_command(path, out))
+    assert result.returncode == 2
+    line = one_line(result.stderr, "kpgen: error")
+    assert str(path) in line and "id must be int" in line
+    assert not (out / "manifest.json").exists() and not (out / "keypoints").exists()
