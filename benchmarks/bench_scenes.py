@@ -53,9 +53,9 @@ def per_stage(library: Path, cache: Path, count: int) -> dict:
     from kpgen.timing import StageTimer
 
     settings = settings_from_dict(CONFIG)
-    entries = library_entries(read_library(library), cache_dir=cache)
-    models = {o["id"]: load_model(o["mesh"], units=o["units"], name=o["name"]) for o in entries}
     renderer = shared_renderer()
+    entries = library_entries(read_library(library), 8, renderer, cache_dir=cache)
+    models = {o["id"]: load_model(o["mesh"], units=o["units"], name=o["name"]) for o in entries}
     assets = make_assets(models, settings, 0)
     for i in range(3):  # warm-up: uploads every model once
         render_sample(renderer, assets, settings, sample_seed(0, 10_000 + i))

@@ -35,7 +35,7 @@ MESHES = {
 def measure_one(path: Path, runs: int) -> dict:
     """Run the job ``runs`` times in this process; median stage times, memory, repeatability."""
     from kpgen.render.renderer import shared_renderer
-    from kpgen.render.sift_fps import JobSettings, camera_setup, run_job, selection_poses
+    from kpgen.keypoint_job import JobSettings, camera_setup, run_job, selection_poses
     from kpgen.timing import peak_rss_mb
 
     settings = JobSettings()

@@ -70,9 +70,12 @@ def main():
 def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, seed, image_size,
                    radius_px, out_dir, name, vis, workers, gl):
     """Choose SIFT-FPS keypoints for each mesh and write FFB6D keypoint files."""
+    from functools import partial
+
     from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.keypoint_job import JobSettings, run_batch
     from kpgen.mesh import find_meshes
-    from kpgen.render.sift_fps import JobSettings, run_batch
+    from kpgen.render.renderer import shared_renderer
 
     paths = list(meshes) + (find_meshes(mesh_dir) if mesh_dir else [])
     if not paths:
@@ -88,7 +91,7 @@ def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, s
     settings = JobSettings(n=n, views=views, holdout_views=holdout_views, detector=detector.lower(),
                            image_size=image_size, radius_px=radius_px, units=units, seed=seed)
     jobs = [(path, name) for path in paths]
-    outcomes = _with_progress(run_batch(jobs, settings, out_dir, vis, workers, gl), len(jobs))
+    outcomes = _with_progress(run_batch(jobs, settings, out_dir, vis, workers, partial(shared_renderer, gl)), len(jobs))
     failed = _print_outcomes(outcomes)
     if failed:
         sys.exit(ERROR_EXIT)

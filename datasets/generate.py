@@ -20,6 +20,7 @@ import numpy as np
 
 from kpgen.errors import InputError, raise_pending_stop
 from kpgen.mesh import load_model
+from kpgen.render.renderer import shared_renderer
 from kpgen.workers import WorkerPool
 from kpgen.datasets.library import library_entries, read_library
 from kpgen.datasets.shards import (FORMAT, FORMAT_VERSION, MANIFEST, ShardWriter, locked_manifest,
@@ -87,7 +88,7 @@ def open_dataset(job: Job, notify=None) -> tuple:
         if manifest is not None:
             _check_same_dataset(manifest, dataset_header(job, None), job.out)
         (job.out / (MANIFEST + ".tmp")).unlink(missing_ok=True)  # left by a job killed mid-write
-        objects = library_entries(read_library(job.library), job.n_keypoints,
+        objects = library_entries(read_library(job.library), job.n_keypoints, shared_renderer(job.gl),
                                   cache_dir=job.out / "keypoints", notify=notify)
         header = dataset_header(job, objects)
         if manifest is None:
@@ -144,8 +145,6 @@ def _start_worker(objects: list, settings: SceneSettings, seed: int, gl: str, th
     global _context
     if threads:
         os.environ["LP_NUM_THREADS"] = str(threads)
-    from kpgen.render.renderer import shared_renderer
-
     models = {o["id"]: load_model(o["mesh"], units=o["units"], name=o["name"]) for o in objects}
     _context = (shared_renderer(gl), make_assets(models, settings, seed), settings)
 

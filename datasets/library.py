@@ -24,6 +24,7 @@ import numpy as np
 
 from kpgen.errors import InputError
 from kpgen.keypoint_io import read_points
+from kpgen.keypoint_job import JobSettings, run_job, write_result
 from kpgen.mesh import find_meshes, load_model
 
 
@@ -130,14 +131,12 @@ def existing_keypoints(obj: LibraryObject, model, n: int, folders=()) -> tuple:
     return None, f"no {names} with its _keypoints.json in {places}"
 
 
-def library_entries(objects, n_keypoints: int = 8, renderer=None, cache_dir=None, notify=None) -> list:
+def library_entries(objects, n_keypoints: int, renderer, cache_dir=None, notify=None) -> list:
     """Manifest entries (id, name, mesh, mesh_sha256, units, diameter, keypoints, center,
-    corners, symmetric) for ``objects``; missing keypoints are computed with SIFT-FPS and,
-    with ``cache_dir``, written there and read back, so the entry holds exactly what the
-    files hold. ``notify(line)`` hears which keypoint files each object uses, or why it
-    selects anew."""
-    from kpgen.render.sift_fps import JobSettings, run_job, write_result
-
+    corners, symmetric) for ``objects``; missing keypoints are computed with SIFT-FPS on
+    ``renderer`` and, with ``cache_dir``, written there and read back, so the entry holds
+    exactly what the files hold. ``notify(line)`` hears which keypoint files each object
+    uses, or why it selects anew."""
     notify = notify or (lambda line: None)
     entries = []
     for obj in objects:
@@ -145,10 +144,6 @@ def library_entries(objects, n_keypoints: int = 8, renderer=None, cache_dir=None
         keypoints, source = existing_keypoints(obj, model, n_keypoints, [cache_dir] if cache_dir else [])
         if keypoints is None:
             notify(f"{obj.name}: {source}; selecting {n_keypoints} SIFT-FPS keypoints")
-            if renderer is None:
-                from kpgen.render.renderer import shared_renderer
-
-                renderer = shared_renderer()
             result = run_job(obj.mesh, JobSettings(n=n_keypoints, units=obj.units), renderer, name=obj.name)
             keypoints = result.selection.keypoints
             if cache_dir is not None:

@@ -30,7 +30,7 @@ def example_library(folder, renderer):
     """The built-in examples written to ``folder`` with their SIFT-FPS keypoint files (quick
     settings); the folder, usable as an object library."""
     from kpgen.examples import write_examples
-    from kpgen.render.sift_fps import JobSettings, run_and_write
+    from kpgen.keypoint_job import JobSettings, run_and_write
 
     for mesh in write_examples(folder):
         outcome = run_and_write(mesh, JobSettings(views=16, holdout_views=4), None, folder, False, renderer=renderer)

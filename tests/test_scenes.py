@@ -19,7 +19,7 @@ from kpgen.datasets.shards import Dataset, mm_to_depth
 from kpgen.datasets.synth import SceneSettings, settings_from_dict
 from kpgen.geometry import to_homogeneous
 from kpgen.mesh import load_model
-from kpgen.render.sift_fps import JobSettings, run_and_write
+from kpgen.keypoint_job import JobSettings, run_and_write
 from meshes import example_library
 
 SMALL_CAMERA = [286.2, 286.8, 161.6, 120.5, 320, 240]  # LineMOD's K at half resolution

@@ -15,7 +15,7 @@ from conftest import SHARED_MESHES, asset
 from kpgen.examples import write_examples
 from kpgen.keypoint_io import read_points
 from kpgen.mesh import load_model
-from kpgen.render.sift_fps import JobSettings, run_and_write
+from kpgen.keypoint_job import JobSettings, run_and_write
 
 FAST = ["--views", "32", "--holdout-views", "12"]
 TEXTURED = ["fuze", "banana", "gltf_duck"]

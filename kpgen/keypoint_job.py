@@ -1,6 +1,9 @@
-"""The SIFT-FPS job for one mesh: load, render views, detect, lift, select, report.
+"""The job `kpgen select` runs: per mesh load, render views, detect, lift, select, report, write.
 
-The algorithm is in `kpgen.select`; this module supplies it with rendered views.
+The algorithm is in `kpgen.select`; this module supplies it with rendered views. The
+renderer is the caller's: a `kpgen.render.Renderer` (anything with ``render_colour`` and
+``forget``) for one process, or, for a pool of workers, a picklable function that makes
+one in each worker.
 """
 
 import time
@@ -21,9 +24,8 @@ from kpgen.lift import SurfaceCaster
 from kpgen.mesh import load_model
 from kpgen.select import SelectSettings, View, holdout_report, lift_detections, select_keypoints
 from kpgen.timing import StageTimer
+from kpgen.viewpoints import fibonacci_sphere, fill_distance, view_poses
 from kpgen.workers import WorkerPool
-from kpgen.render.renderer import shared_renderer
-from kpgen.render.viewpoints import fibonacci_sphere, fill_distance, view_poses
 
 
 @dataclass(frozen=True)
@@ -172,11 +174,9 @@ class Outcome:
     error: str | None = None
 
 
-def run_and_write(path, settings: JobSettings, name, out_dir, vis: bool, gl: str = "egl",
-                  renderer=None) -> Outcome:
+def run_and_write(path, settings: JobSettings, name, out_dir, vis: bool, renderer) -> Outcome:
     """Run one mesh and write its files; a user error becomes the outcome's ``error``."""
     try:
-        renderer = renderer or shared_renderer(gl)
         result = run_job(path, settings, renderer, name=name)
         renderer.forget(result.model)
         files = write_result(result, out_dir, vis)
@@ -191,19 +191,31 @@ def run_and_write(path, settings: JobSettings, name, out_dir, vis: bool, gl: str
                    result.selection.warnings)
 
 
-def run_batch(jobs, settings: JobSettings, out_dir, vis: bool, workers: int, gl: str):
+def run_batch(jobs, settings: JobSettings, out_dir, vis: bool, workers: int, make_renderer):
     """Run ``jobs`` (a list of (path, name or None)); yields an `Outcome` per mesh as each finishes.
 
-    With ``workers`` > 1 the meshes run in that many processes, each with its own GL context.
+    ``make_renderer()`` gives this process's renderer; with ``workers`` > 1 the meshes run in
+    that many processes, each calling it once for a GL context of its own.
     """
     if workers <= 1 or len(jobs) == 1:
-        renderer = shared_renderer(gl)
+        renderer = make_renderer()
         for path, name in jobs:
-            yield run_and_write(path, settings, name, out_dir, vis, renderer=renderer)
+            yield run_and_write(path, settings, name, out_dir, vis, renderer)
         return
-    with WorkerPool(workers) as pool:
-        futures = [pool.submit(run_and_write, path, settings, name, out_dir, vis, gl)
-                   for path, name in jobs]
+    with WorkerPool(workers, _start_worker, (make_renderer,)) as pool:
+        futures = [pool.submit(_run_in_worker, path, settings, name, out_dir, vis) for path, name in jobs]
         for future in as_completed(futures):
             raise_pending_stop()
             yield future.result()
+
+
+_worker_renderer = None
+
+
+def _start_worker(make_renderer):
+    global _worker_renderer
+    _worker_renderer = make_renderer()
+
+
+def _run_in_worker(path, settings: JobSettings, name, out_dir, vis: bool) -> Outcome:
+    return run_and_write(path, settings, name, out_dir, vis, _worker_renderer)
