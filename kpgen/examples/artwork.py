@@ -1,45 +1,14 @@
-"""Procedurally textured example objects: a labelled can and a printed box.
+"""Procedural print art for the example objects: labels, lids and box faces.
 
-They give the SIFT keypoint pipeline something real to work on on a fresh machine with no
-downloaded data. Textures are drawn with numpy and OpenCV only (smooth noise, blobs,
-polygons, irregular stripes, text, small print, barcodes, matrix codes), laid out in distinct
-panels so that keypoints are rich and distinctive rather than repetitive.
-
-All lengths are metres, objects are centred at the origin, faces are wound counter-clockwise
-seen from outside. UVs follow trimesh's convention: ``(u, v)`` in ``[0, 1]``, ``v = 0`` at the
-bottom row of the image. Every function that draws takes ``seed`` (an int or a
-``numpy.random.Generator``); the same seed gives the same texture and the same GLB bytes.
-
-Meshes carry UV seams (duplicated vertices), so ``Trimesh.is_watertight`` on them is False;
-merged by position (``trimesh.Trimesh(mesh.vertices, mesh.faces)``) they are closed.
+Drawn with numpy and OpenCV only (smooth noise, blobs, polygons, irregular stripes, text,
+small print, barcodes, matrix codes), laid out in distinct panels so that keypoints are
+rich and distinctive rather than repetitive. Images are RGB uint8 (H, W, 3); every function
+draws with the ``numpy.random.Generator`` it is given.
 """
-
-from __future__ import annotations
-
-import pathlib
 
 import cv2
 import numpy as np
-import PIL.Image
-import trimesh
 
-__all__ = [
-    "BOX_SIZE",
-    "CAN_DIAMETER",
-    "CAN_HEIGHT",
-    "EXAMPLES",
-    "TEXTURE_SIZE",
-    "make_box",
-    "make_can",
-    "write_examples",
-]
-
-CAN_DIAMETER = 0.066  #: can diameter, m (extent along x and y)
-CAN_HEIGHT = 0.122  #: can height, m (extent along z)
-BOX_SIZE = (0.150, 0.050, 0.100)  #: box extents (x width, y depth, z height), m
-TEXTURE_SIZE = 1024  #: atlas side, px (RGB uint8, square)
-
-_CAN_SEGMENTS = 128  # multiple of 4: the polygon touches the +-x and +-y extremes
 _FONTS = (
     cv2.FONT_HERSHEY_SIMPLEX,
     cv2.FONT_HERSHEY_DUPLEX,
@@ -57,7 +26,7 @@ _AA = cv2.LINE_AA
 # ----------------------------------------------------------------------------------------
 
 
-def _colour(rng: np.random.Generator, sat=(0.5, 1.0), val=(0.4, 1.0)) -> tuple[int, int, int]:
+def colour(rng: np.random.Generator, sat=(0.5, 1.0), val=(0.4, 1.0)) -> tuple[int, int, int]:
     """A random RGB colour as a tuple of three ints in 0..255."""
     hsv = np.array([[[rng.uniform(0, 180), rng.uniform(*sat) * 255, rng.uniform(*val) * 255]]])
     rgb = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0]
@@ -72,7 +41,7 @@ def _smooth_noise(rng: np.random.Generator, h: int, w: int, cells: int) -> np.nd
     return np.clip(cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC), 0.0, 1.0)
 
 
-def _noise_fill(rng: np.random.Generator, h: int, w: int, colour, amount: float = 0.35) -> np.ndarray:
+def noise_fill(rng: np.random.Generator, h: int, w: int, colour, amount: float = 0.35) -> np.ndarray:
     """A colour modulated by multi-octave noise (paper, print, metal), uint8 (h, w, 3)."""
     lum = sum(_smooth_noise(rng, h, w, c) * a for c, a in ((4, 0.5), (16, 0.3), (64, 0.2)))
     tint = np.stack([_smooth_noise(rng, h, w, 8) for _ in range(3)], axis=-1)
@@ -81,7 +50,7 @@ def _noise_fill(rng: np.random.Generator, h: int, w: int, colour, amount: float 
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def _paste(img: np.ndarray, patch: np.ndarray, x: int, y: int) -> None:
+def paste(img: np.ndarray, patch: np.ndarray, x: int, y: int) -> None:
     """Copy `patch` (h, w, 3) into `img` with its top-left corner at (x, y)."""
     img[y : y + patch.shape[0], x : x + patch.shape[1]] = patch
 
@@ -187,7 +156,7 @@ def _star(img, centre, r_out, r_in, points, colour, angle=0.0) -> None:
 
 def _badge(img, rng, centre, radius, text) -> None:
     """A star burst with a ring and text, e.g. 'NEW' or '-20%'."""
-    _star(img, centre, radius, radius * 0.8, int(rng.integers(9, 16)), _colour(rng),
+    _star(img, centre, radius, radius * 0.8, int(rng.integers(9, 16)), colour(rng),
           rng.uniform(0, np.pi))
     cv2.circle(img, centre, int(radius * 0.68), (250, 245, 230), 2, _AA)
     r = int(radius * 0.55)
@@ -198,11 +167,11 @@ def _badge(img, rng, centre, radius, text) -> None:
 def _illustration(img, rng, rect, n: int = 40) -> None:
     """A 'picture' panel: shaded fruit-like blobs, leaf polygons and speckles over noise."""
     x0, y0, w, h = rect
-    img_full, img = img, _noise_fill(rng, h, w, _colour(rng, val=(0.5, 0.9)), 0.6)
+    img_full, img = img, noise_fill(rng, h, w, colour(rng, val=(0.5, 0.9)), 0.6)
     for _ in range(n):
         cx, cy = int(rng.uniform(0, w)), int(rng.uniform(0, h))
         kind = rng.integers(0, 3)
-        col = _colour(rng)
+        col = colour(rng)
         if kind == 0:  # shaded blob with a highlight
             ax = int(rng.uniform(0.03, 0.12) * min(w, h) + 3)
             ay = int(ax * rng.uniform(0.6, 1.0))
@@ -224,7 +193,7 @@ def _illustration(img, rng, rect, n: int = 40) -> None:
                 px = int(cx + rng.normal(0, 0.03 * w))
                 py = int(cy + rng.normal(0, 0.03 * h))
                 cv2.circle(img, (px, py), int(rng.integers(2, 6)), col, -1, _AA)
-    _paste(img_full, img, x0, y0)
+    paste(img_full, img, x0, y0)
 
 
 def _stripes(img, rng, rect, vertical: bool = False) -> None:
@@ -234,7 +203,7 @@ def _stripes(img, rng, rect, vertical: bool = False) -> None:
     pos = 0
     while pos < length:
         step = int(rng.integers(3, max(4, length // 4)))
-        col = _colour(rng)
+        col = colour(rng)
         if vertical:
             cv2.rectangle(img, (x + pos, y), (min(x + w, x + pos + step) - 1, y + h - 1), col, -1)
         else:
@@ -264,16 +233,16 @@ def _vertical_text(img, rng, rect, colour, text) -> None:
 # ----------------------------------------------------------------------------------------
 
 
-def _can_label(rng, w: int, h: int) -> np.ndarray:
+def can_label(rng, w: int, h: int) -> np.ndarray:
     """The can's wrap-around label, uint8 (h, w, 3); x runs around the can, y top to bottom."""
-    ink, paper = _colour(rng, val=(0.2, 0.5)), _colour(rng, sat=(0.1, 0.4), val=(0.85, 1.0))
-    img = _noise_fill(rng, h, w, paper, 0.3)
+    ink, paper = colour(rng, val=(0.2, 0.5)), colour(rng, sat=(0.1, 0.4), val=(0.85, 1.0))
+    img = noise_fill(rng, h, w, paper, 0.3)
     band = h // 9
     _stripes(img, rng, (0, 0, w, band))
     _stripes(img, rng, (0, h - band, w, band))
     # panel 1: brand
     p = int(0.32 * w)
-    _wavy_band(img, rng, (0, band, p, h - 2 * band), _colour(rng, val=(0.6, 0.9)))
+    _wavy_band(img, rng, (0, band, p, h - 2 * band), colour(rng, val=(0.6, 0.9)))
     _fit_text(img, "RIVERTON", (10, band + 20, p - 20, h // 6), ink, cv2.FONT_HERSHEY_TRIPLEX, 0.12)
     _fit_text(img, "Tomato Soup", (20, band + 40 + h // 6, p - 40, h // 9), ink,
               cv2.FONT_HERSHEY_SCRIPT_COMPLEX, 0.1)
@@ -296,15 +265,15 @@ def _can_label(rng, w: int, h: int) -> np.ndarray:
     side = (w - r) // 2
     _matrix_code(img, rng, (r + 10, band + 30 + (h - 2 * band) // 3, side, side))
     _star(img, (r + side + (w - r - side) // 2, band + 30 + (h - 2 * band) // 3 + side // 2),
-          side // 3, side // 6, 5, _colour(rng), rng.uniform(0, np.pi))
+          side // 3, side // 6, 5, colour(rng), rng.uniform(0, np.pi))
     _small_print(img, rng, (r + 10, h - band - (h - 2 * band) // 4, w - r - 20,
                             (h - 2 * band) // 4 - 8), ink, line_px=10)
     return img
 
 
-def _can_lid(rng, size: int, top: bool) -> np.ndarray:
+def can_lid(rng, size: int, top: bool) -> np.ndarray:
     """A metal lid seen from outside, uint8 (size, size, 3); the lid fills the inscribed circle."""
-    img = _noise_fill(rng, size, size, (182, 184, 190), 0.25)
+    img = noise_fill(rng, size, size, (182, 184, 190), 0.25)
     c, r = size // 2, size // 2 - 2
     for k, shade in ((1.0, 120), (0.93, 215), (0.88, 150), (0.6, 170)):
         cv2.circle(img, (c, c), int(r * k), (shade, shade, shade + 6), 3, _AA)
@@ -329,10 +298,10 @@ def _can_lid(rng, size: int, top: bool) -> np.ndarray:
     return img
 
 
-def _box_face(rng, name: str, w: int, h: int, style) -> np.ndarray:
+def box_face(rng, name: str, w: int, h: int, style) -> np.ndarray:
     """One face of the tea box in its natural orientation, uint8 (h, w, 3); image top = face up."""
     ink, paper, accent = style
-    img = _noise_fill(rng, h, w, paper, 0.3)
+    img = noise_fill(rng, h, w, paper, 0.3)
     if name == "front":
         _illustration(img, rng, (w // 2, h // 5, w // 2 - 12, h - h // 5 - 12), n=50)
         _stripes(img, rng, (0, 0, w, h // 7))
@@ -368,152 +337,3 @@ def _box_face(rng, name: str, w: int, h: int, style) -> np.ndarray:
         _matrix_code(img, rng, (2 * w // 3 + 40, 16, h - 40, h - 40), cells=12)
         _fit_text(img, f"L{rng.integers(10000, 99999)}", (w - 120, h - 40, 108, 28), ink)
     return img
-
-
-# ----------------------------------------------------------------------------------------
-# meshes
-# ----------------------------------------------------------------------------------------
-
-
-def _textured_mesh(vertices, faces, uv, normals, atlas, name) -> trimesh.Trimesh:
-    """A trimesh with a PBR base-colour texture; arrays are kept exactly as given."""
-    material = trimesh.visual.material.PBRMaterial(
-        name=name,
-        baseColorTexture=PIL.Image.fromarray(atlas),
-        metallicFactor=0.0,
-        roughnessFactor=0.8,
-    )
-    visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
-    return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals,
-                           visual=visual, process=False)
-
-
-def _px_to_uv(x, y, size: int = TEXTURE_SIZE) -> np.ndarray:
-    """Atlas pixel coordinates (x right, y down, edges at integers) to trimesh UVs, (N, 2)."""
-    return np.stack([np.asarray(x, float) / size, 1.0 - np.asarray(y, float) / size], axis=-1)
-
-
-def make_can(seed: int | np.random.Generator = 0) -> trimesh.Trimesh:
-    """A labelled food can: closed cylinder, 66 mm across, 122 mm tall, axis z, centred at 0.
-
-    Returns a ``trimesh.Trimesh`` in metres with 4 n + 4 vertices and 4 n faces (n = 128
-    segments): the side (seam vertices duplicated at u = 0 and u = 1) and two lids (centre fan).
-    Texture: RGB uint8 (1024, 1024, 3) atlas; rows 0..602 hold the wrap-around label (u runs
-    with the angle about +z, readable from outside), below it the top lid (left) and the bottom
-    lid (right), each seen from outside.
-    """
-    rng = np.random.default_rng(seed)
-    n, r, hh, size = _CAN_SEGMENTS, CAN_DIAMETER / 2, CAN_HEIGHT / 2, TEXTURE_SIZE
-    label_h = round(size * CAN_HEIGHT / (np.pi * CAN_DIAMETER))  # undistorted label aspect
-    lid_size, lid_y = 404, label_h + (size - label_h - 404) // 2
-    lid_x = (56, size - 56 - lid_size)
-
-    atlas = _noise_fill(rng, size, size, (160, 160, 165), 0.2)
-    _paste(atlas, _can_label(rng, size, label_h), 0, 0)
-    _paste(atlas, _can_lid(rng, lid_size, top=True), lid_x[0], lid_y)
-    _paste(atlas, _can_lid(rng, lid_size, top=False), lid_x[1], lid_y)
-
-    theta = 2 * np.pi * np.arange(n) / n
-    ring = np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
-    ring_seam = np.vstack([ring, ring[:1]])  # n + 1 columns, the last repeats the first
-    z = np.full((n + 1, 1), hh)
-    side = np.vstack([np.hstack([ring_seam, -z]), np.hstack([ring_seam, z])])
-    u = np.arange(n + 1) * size / n
-    side_uv = np.vstack([_px_to_uv(u, np.full(n + 1, label_h)), _px_to_uv(u, np.zeros(n + 1))])
-    radial = np.hstack([ring_seam / r, np.zeros((n + 1, 1))])
-    side_normals = np.vstack([radial, radial])
-    i = np.arange(n)
-    b0, b1, t0, t1 = i, i + 1, n + 1 + i, n + 2 + i
-    side_faces = np.vstack([np.stack([b0, b1, t1], 1), np.stack([b0, t1, t0], 1)])
-
-    verts, uvs, normals, faces = [side], [side_uv], [side_normals], [side_faces]
-    start = len(side)
-    lid_r = lid_size / 2 - 2
-    for sign, x0 in ((1.0, lid_x[0]), (-1.0, lid_x[1])):
-        c = start  # centre vertex index, ring follows
-        verts.append(np.vstack([[0.0, 0.0, sign * hh], np.hstack([ring, np.full((n, 1), sign * hh)])]))
-        cx, cy = x0 + lid_size / 2, lid_y + lid_size / 2
-        # top seen from above: x right, y up; bottom seen from below: x right, y down
-        px = np.concatenate([[cx], cx + lid_r * np.cos(theta)])
-        py = np.concatenate([[cy], cy - sign * lid_r * np.sin(theta)])
-        uvs.append(_px_to_uv(px, py))
-        normals.append(np.tile([0.0, 0.0, sign], (n + 1, 1)))
-        a, b = c + 1 + i, c + 1 + (i + 1) % n
-        faces.append(np.stack([np.full(n, c), a, b] if sign > 0 else [np.full(n, c), b, a], 1))
-        start += n + 1
-
-    return _textured_mesh(np.vstack(verts), np.vstack(faces), np.vstack(uvs),
-                          np.vstack(normals), atlas, "can")
-
-
-# face name -> (outward normal, right, up) unit axes; right x up = normal (CCW from outside)
-_BOX_FACES = {
-    "front": ((0, -1, 0), (1, 0, 0), (0, 0, 1)),
-    "back": ((0, 1, 0), (-1, 0, 0), (0, 0, 1)),
-    "right": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
-    "left": ((-1, 0, 0), (0, -1, 0), (0, 0, 1)),
-    "top": ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
-    "bottom": ((0, 0, -1), (1, 0, 0), (0, -1, 0)),
-}
-# face name -> atlas slot (x, y, w, h) px and whether the face lies rotated 90 deg CCW there;
-# 250 x 250 mm of faces at 4.096 px/mm
-_BOX_SLOTS = {
-    "front": ((0, 0, 614, 410), False),
-    "back": ((0, 410, 614, 410), False),
-    "bottom": ((0, 820, 614, 204), False),
-    "left": ((614, 0, 205, 410), False),
-    "right": ((614, 410, 205, 410), False),
-    "top": ((819, 0, 205, 614), True),
-}
-
-
-def make_box(seed: int | np.random.Generator = 0) -> trimesh.Trimesh:
-    """A printed tea box, 150 x 50 x 100 mm (x width, y depth, z height), centred at 0.
-
-    Returns a ``trimesh.Trimesh`` in metres with 24 vertices and 12 faces: each face has its own
-    4 vertices and its own design (front at -y with the brand, back at +y with nutrition table
-    and barcode, side panels, top with an opening flap, bottom with codes). Texture: RGB uint8
-    (1024, 1024, 3) atlas, faces at about 4.1 px/mm.
-    """
-    rng = np.random.default_rng(seed)
-    size = TEXTURE_SIZE
-    style = (_colour(rng, val=(0.15, 0.4)), _colour(rng, sat=(0.2, 0.6), val=(0.8, 1.0)),
-             _colour(rng, val=(0.5, 0.8)))
-    atlas = _noise_fill(rng, size, size, style[1], 0.3)
-    half = np.asarray(BOX_SIZE) / 2
-    verts, uvs, normals, faces = [], [], [], []
-    for k, (name, (normal, right, up)) in enumerate(_BOX_FACES.items()):
-        (x, y, w, h), rotated = _BOX_SLOTS[name]
-        nw, nh = (h, w) if rotated else (w, h)  # natural (unrotated) size
-        img = _box_face(rng, name, nw, nh, style)
-        _paste(atlas, np.ascontiguousarray(np.rot90(img)) if rotated else img, x, y)
-        n_, r_, u_ = (np.asarray(a, float) for a in (normal, right, up))
-        centre = n_ * half
-        ext_r, ext_u = np.abs(r_) @ half, np.abs(u_) @ half
-        ab = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)  # BL, BR, TR, TL; a right, b down
-        corners = centre + np.outer(2 * ab[:, 0] - 1, r_ * ext_r) + np.outer(1 - 2 * ab[:, 1], u_ * ext_u)
-        if rotated:  # np.rot90 (CCW): natural (a, b) -> atlas (x + b w, y + (1 - a) h)
-            px, py = x + ab[:, 1] * w, y + (1 - ab[:, 0]) * h
-        else:
-            px, py = x + ab[:, 0] * w, y + ab[:, 1] * h
-        verts.append(corners)
-        uvs.append(_px_to_uv(px, py))
-        normals.append(np.tile(n_, (4, 1)))
-        faces.append(4 * k + np.array([[0, 1, 2], [0, 2, 3]]))
-    return _textured_mesh(np.vstack(verts), np.vstack(faces), np.vstack(uvs),
-                          np.vstack(normals), atlas, "box")
-
-
-EXAMPLES = {"can": make_can, "box": make_box}
-
-
-def write_examples(out_dir, seed: int = 0) -> list[pathlib.Path]:
-    """Write ``can.glb`` and ``box.glb`` (texture embedded as PNG) to `out_dir`; return the paths."""
-    out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for name, make in EXAMPLES.items():
-        path = out / f"{name}.glb"
-        path.write_bytes(make(seed).export(file_type="glb"))
-        paths.append(path)
-    return paths
