@@ -3,31 +3,33 @@
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 
 from kpgen.errors import InputError
 from kpgen.geometry import project, to_homogeneous
 from kpgen.mesh import load_model
-from kpgen.datasets.shards import Dataset, check_format, mm_to_depth, read_manifest, sha256_file
+from kpgen.datasets.shards import Dataset, ShardReader, mm_to_depth, read_manifest, sha256_file
 
 BOX_EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
 def info(folder) -> dict:
-    """Samples, shards, bytes, objects and instances per object, and a visibility histogram."""
+    """Samples, shards, bytes, objects and instances per object, and a visibility histogram.
+    `InputError` naming the manifest or the shard that cannot be read."""
     dataset = Dataset(folder)
     counts, visibility = {}, []
     for shard in dataset.shards:
-        with h5py.File(shard.path, "r") as f:
-            obj_id, visib = f["obj_id"][:], f["visib_fract"][:]
+        obj_id, visib = shard.column("obj_id"), shard.column("visib_fract")
+        if obj_id.ndim != 2 or visib.shape != obj_id.shape:
+            raise InputError(f"obj_id {obj_id.shape} and visib_fract {visib.shape} do not match; the shard "
+                             f"is damaged", shard.path)
         valid = obj_id >= 0
         for i, c in zip(*np.unique(obj_id[valid], return_counts=True)):
             counts[int(i)] = counts.get(int(i), 0) + int(c)
         visibility.append(visib[valid])
     visibility = np.concatenate(visibility) if visibility else np.zeros(0)
-    histogram, edges = np.histogram(visibility, bins=10, range=(0.0, 1.0))
-    names = {o["id"]: o["name"] for o in dataset.objects}
+    histogram, edges = np.histogram(visibility[np.isfinite(visibility)], bins=10, range=(0.0, 1.0))
+    names = {o["id"]: o.get("name", "?") for o in dataset.objects}
     return {
         "dataset": str(dataset.folder),
         "samples": len(dataset),
@@ -51,16 +53,21 @@ def verify(folder, spot_checks: int = 3, renderer=None) -> list:
         if not path.is_file():
             problems.append(f"{path}: listed in the manifest but missing")
             continue
-        if sha256_file(path) != entry["sha256"]:
+        try:
+            digest = sha256_file(path)
+        except OSError as error:
+            problems.append(f"{path}: unreadable ({error.strerror or error})")
+            continue
+        if digest != entry["sha256"]:
             problems.append(f"{path}: checksum differs from the manifest (damaged or changed)")
             continue
+        reader = ShardReader(path, samples=entry["samples"])
         try:
-            with h5py.File(path, "r") as f:
-                check_format(f, path)
-                if len(f["seed"]) != entry["samples"]:
-                    problems.append(f"{path}: holds {len(f['seed'])} samples, the manifest says {entry['samples']}")
-        except (OSError, InputError) as error:
-            problems.append(f"{path}: unreadable ({error})")
+            len(reader)  # opens it: format, version and sample count
+        except InputError as error:
+            problems.append(str(error))
+        finally:
+            reader.close()
     if not problems and spot_checks > 0:
         problems += _spot_check(folder, manifest, spot_checks, renderer)
     return problems
@@ -69,9 +76,9 @@ def verify(folder, spot_checks: int = 3, renderer=None) -> list:
 def _spot_check(folder, manifest, count, renderer) -> list:
     dataset = Dataset(folder)
     models = {}
-    for o in manifest["objects"]:
-        if o.get("mesh") and Path(o["mesh"]).is_file():
-            models[o["id"]] = load_model(o["mesh"], units=o["units"], name=o["name"])
+    for o in dataset.objects:
+        if isinstance(o.get("mesh"), str) and Path(o["mesh"]).is_file():
+            models[o["id"]] = load_model(o["mesh"], units=o.get("units", "auto"), name=o.get("name"))
     if not models or len(dataset) == 0:
         return []
     if renderer is None:
@@ -81,7 +88,11 @@ def _spot_check(folder, manifest, count, renderer) -> list:
     problems = []
     picks = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
     for index in picks:
-        sample = dataset[int(index)]
+        try:
+            sample = dataset[int(index)]
+        except InputError as error:
+            problems.append(str(error))
+            continue
         height, width = sample.instance.shape
         for k, (obj, pose, visib) in enumerate(zip(sample.obj_id, sample.pose, sample.visib_fract), start=1):
             if int(obj) not in models:
@@ -112,32 +123,57 @@ def _palette(n: int) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
 
 
+def _points(entry: dict, key: str, count=None):
+    """(N,3) float array of an object entry's ``key`` ("corners", "keypoints"), or None when
+    it is absent or not N finite 3D points (nothing is drawn then)."""
+    try:
+        points = np.asarray(entry.get(key), dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if points.ndim != 2 or points.shape[1:] != (3,) or not len(points) or not np.isfinite(points).all():
+        return None
+    return points if count is None or len(points) == count else None
+
+
+def _pixel(uv) -> tuple:
+    """A projected point as integer pixel coordinates cv2 accepts (far points clamped)."""
+    return tuple(int(v) for v in np.clip(np.nan_to_num(np.round(uv), nan=-1e5), -1e5, 1e5))
+
+
 def show(folder, index: int) -> np.ndarray:
     """(H*2+header, W*2, 3) uint8 RGB panel of sample ``index``: RGB with each instance's
-    projected keypoints and 3D box, sensor depth, filled depth, instance masks."""
+    projected keypoints and 3D box, sensor depth, filled depth, instance masks.
+    `InputError` naming the manifest, or the shard and the sample, that cannot be read."""
     dataset = Dataset(folder)
+    if len(dataset) == 0:
+        raise InputError("dataset holds no samples", dataset.folder / "manifest.json")
     if not 0 <= index < len(dataset):
         raise InputError(f"sample {index} is outside 0..{len(dataset) - 1}", folder)
     sample = dataset[index]
     objects = {o["id"]: o for o in dataset.objects}
     colors = _palette(max(1, len(sample.obj_id)))
     rgb = np.ascontiguousarray(sample.rgb)
+    K = sample.K.astype(np.float64)
+    drawable = np.isfinite(K).all() and abs(np.linalg.det(K)) > 1e-12
     for k, (obj, pose) in enumerate(zip(sample.obj_id, sample.pose)):
         entry = objects.get(int(obj))
-        if entry is None:
+        if entry is None or not drawable or not np.isfinite(pose).all():
             continue
         T = to_homogeneous(pose[:, :3], pose[:, 3])
         color = tuple(int(c) for c in colors[k])
-        corners, _ = project(sample.K.astype(float), T, np.array(entry["corners"]))
-        for a, b in BOX_EDGES:
-            cv2.line(rgb, tuple(np.round(corners[a]).astype(int)), tuple(np.round(corners[b]).astype(int)),
-                     color, 1, cv2.LINE_AA)
-        keypoints, _ = project(sample.K.astype(float), T, np.array(entry["keypoints"]))
-        for u, v in keypoints:
-            cv2.circle(rgb, (int(round(u)), int(round(v))), 3, color, -1, cv2.LINE_AA)
-        top = corners.min(axis=0).astype(int)
-        cv2.putText(rgb, entry["name"], (int(top[0]), max(10, int(top[1]) - 4)), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.4, color, 1, cv2.LINE_AA)
+        corners = _points(entry, "corners", 8)
+        with np.errstate(all="ignore"):  # points behind the camera project anywhere
+            if corners is not None:
+                corners, _ = project(K, T, corners)
+                for a, b in BOX_EDGES:
+                    cv2.line(rgb, _pixel(corners[a]), _pixel(corners[b]), color, 1, cv2.LINE_AA)
+                top = _pixel(np.nan_to_num(corners, nan=1e5).min(axis=0))
+                cv2.putText(rgb, str(entry.get("name", obj)), (top[0], max(10, top[1] - 4)),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1, cv2.LINE_AA)
+            keypoints = _points(entry, "keypoints")
+            if keypoints is not None:
+                for uv in project(K, T, keypoints)[0]:
+                    cv2.circle(rgb, _pixel(uv), 3, color, -1, cv2.LINE_AA)
     depth, filled = mm_to_depth(sample.depth), mm_to_depth(sample.depth_filled)
     far = float(np.percentile(filled[filled > 0], 99)) if (filled > 0).any() else 1.0
     masks = np.zeros_like(rgb)
@@ -151,4 +187,3 @@ def show(folder, index: int) -> np.ndarray:
             f"depth | filled depth | instances")
     cv2.putText(header, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return np.vstack([header, panel])
-
