@@ -45,13 +45,11 @@ def verify_command(dataset, spot_checks):
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG to write.")
 def show_command(dataset, index, out):
     """Picture of one sample: RGB with keypoints and 3D boxes, depth, filled depth, masks."""
-    import cv2
-
+    from kpgen.datasets.bop import write_image
     from kpgen.datasets.inspect import show
 
     panel = show(dataset, index)
-    if not cv2.imwrite(str(out), panel[..., ::-1]):
-        raise InputError("cannot write image", out)
+    write_image(out, panel[..., ::-1])
     click.echo(str(out))
 
 

@@ -25,8 +25,13 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
+import struct
+import sys
+import tempfile
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,10 +46,11 @@ from kpgen.render.renderer import shared_renderer
 from kpgen.render.silhouette import mask_extent, silhouette
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, MANIFEST, Dataset, Sample, depth_to_mm, mm_to_depth, read_manifest,
-    ShardWriter, shard_name, write_manifest,
+    ShardWriter, shard_name, write_manifest, os_reason,
 )
 
-__all__ = ["from_bop", "export_bop", "bop_bbox", "shard_box", "write_model_ply", "VISIB_TOLERANCE_MM"]
+__all__ = ["from_bop", "scan_split", "read_frame", "export_bop", "bop_bbox", "shard_box", "write_model_ply",
+           "read_image", "encode_image", "write_image", "VISIB_TOLERANCE_MM"]
 
 RGB_FOLDERS = ("rgb", "gray")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -52,6 +58,9 @@ DEPTH_SUFFIXES = (".png", ".tif", ".tiff")
 VISIB_TOLERANCE_MM = 20.0  # a rendered pixel is visible unless a reading lies this much in front
 MAX_INSTANCES = 255  # the instance map is uint8
 UNCOLOURED_GREY = 178  # the renderer's colour (0.7) for meshes without appearance
+SCENE_NAME = re.compile(r"[0-9]{6}")  # BOP scene folders: 000000 .. 999999
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+ROTATION_TOLERANCE = 0.02  # most |R R^T - I| of a cam_R_m2c (BOP files round to about 1e-3)
 
 
 # =========================================================================== import
@@ -67,6 +76,82 @@ class _Frame:
     gt: list  # [(gt index, obj_id, R (3,3) float64, t (3,) float64 mm)]
     gt_info: list | None
     mask_visib: Path | None  # the scene's mask_visib folder, when it has one
+
+
+@dataclass
+class SplitScan:
+    """What `scan_split` found: the frames to convert (scene, then image order), the scene
+    ids, the mask source per scene ("mask_visib" or "rendered"), the frames skipped
+    ("SCENE/IMAGE"), the object ids with a model file (``present``: id -> PLY path) and
+    without (``missing``), models_info.json (id -> entry) and one note per skipped frame
+    and per missing model."""
+
+    scene_ids: list
+    frames: list
+    masks: dict
+    skipped: list
+    present: dict
+    missing: list
+    info: dict
+    notes: list
+
+
+def scan_split(bop_dir, split: str, scenes=None) -> SplitScan:
+    """Read and check everything of a BOP split that `from_bop` needs before it converts a
+    frame: the scene folders, their JSON tables, models_info.json, which frames have colour
+    and depth images, which objects have models, and that every mask of a kept instance is
+    there. Reads no image. `InputError` naming the file or folder on anything missing or
+    malformed, so that a conversion fails before it writes anything."""
+    bop_dir = Path(bop_dir).absolute()
+    if not bop_dir.is_dir():
+        raise InputError("no such BOP dataset folder", bop_dir)
+    split_dir = bop_dir / split
+    if not split_dir.is_dir():
+        found = sorted(p.name for p in bop_dir.iterdir() if p.is_dir() and p.name not in ("models",))
+        raise InputError(f"no split {split!r} in this BOP folder (it has: {', '.join(found) or 'none'})",
+                         split_dir)
+    scene_ids = _scene_ids(split_dir, scenes)
+    notes, skipped, frames, masks = [], [], [], {}
+    for scene in scene_ids:
+        scene_frames, scene_skipped, scene_masks = _scene_frames(split_dir / f"{scene:06d}", scene)
+        frames += scene_frames
+        masks[scene] = scene_masks
+        for name, why in scene_skipped:
+            skipped.append(name)
+            notes.append(f"frame {name} skipped: {why}")
+    if not frames:
+        first = f"; frame {notes[0][6:]}" if notes else ""
+        raise InputError(f"no frame of the split has both a colour and a depth image{first}", split_dir)
+
+    models_dir = bop_dir / "models"
+    info = _models_info(models_dir)
+    present, missing = {}, []
+    for frame in frames:
+        for _, obj_id, _, _ in frame.gt:
+            if obj_id in present or obj_id in missing:
+                continue
+            mesh = models_dir / f"obj_{obj_id:06d}.ply"
+            if mesh.is_file():
+                present[obj_id] = mesh
+            else:
+                missing.append(obj_id)
+    missing.sort()
+    if missing and not present:
+        raise InputError(f"no object of the split's frames has a model here (none of "
+                         f"{', '.join(f'obj_{i:06d}.ply' for i in missing[:5])}{', ...' if len(missing) > 5 else ''})",
+                         models_dir)
+    for obj_id in missing:
+        notes.append(f"object {obj_id} has no model ({models_dir / f'obj_{obj_id:06d}.ply'}); "
+                     f"its instances are dropped")
+    for frame in frames:  # masks of the kept instances, so that none is found missing mid-way
+        if frame.mask_visib is None:
+            continue
+        for index, obj_id, _, _ in frame.gt:
+            path = frame.mask_visib / f"{frame.image:06d}_{index:06d}.png"
+            if obj_id in present and not path.is_file():
+                raise InputError(f"mask of image {frame.image} instance {index} is missing (the scene has a "
+                                 f"mask_visib folder, so every instance needs its mask)", path)
+    return SplitScan(scene_ids, frames, masks, skipped, dict(sorted(present.items())), missing, info, notes)
 
 
 def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n_keypoints: int = 8,
@@ -100,63 +185,33 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
     instance only where the sensor depth is missing or the rendered surface lies at most
     ``visib_tolerance_mm`` behind the reading (so occluders without a model cut the masks).
 
-    Instances whose ``models/obj_XXXXXX.ply`` is missing are dropped (one warning and one note
-    per object id); frames without a depth (or colour) image are skipped with a note each.
+    Instances whose ``models/obj_XXXXXX.ply`` is missing are dropped (one note per object
+    id); frames without a depth (or colour) image are skipped with a note each.
 
     Returns a summary: out_dir, samples, shards, shards_written, shards_resumed, scenes,
     objects (ids in the library), frames_skipped ("SCENE/IMAGE"), instances_dropped (in the
     frames this run converted), masks
     ("mask_visib" or "rendered" per scene id) and notes.
 
-    Raises `InputError` naming the file or folder on a missing folder, split or scene, on
-    malformed JSON and on images that do not match their tables.
+    Raises `InputError` naming the file or folder on a missing folder, split, scene, table,
+    depth_scale or mask, on malformed JSON, on undecodable images and on images that do not
+    match their tables; everything but the images is checked (`scan_split`) before anything
+    is written. A conversion that fails or is interrupted keeps only its complete, listed
+    shards (none: the folder is left as it was found), and the same call again continues.
     """
     bop_dir = Path(bop_dir).absolute()
     out_dir = Path(out_dir).absolute()
     if shard_size < 1:
         raise InputError(f"shard_size must be at least 1, got {shard_size}")
-    if not bop_dir.is_dir():
-        raise InputError("no such BOP dataset folder", bop_dir)
-    split_dir = bop_dir / split
-    if not split_dir.is_dir():
-        found = sorted(p.name for p in bop_dir.iterdir() if p.is_dir() and p.name not in ("models",))
-        raise InputError(f"no split {split!r} in this BOP folder (it has: {', '.join(found) or 'none'})",
-                         split_dir)
-    scene_ids = _scene_ids(split_dir, scenes)
-    notes, skipped = [], []
-    frames, masks = [], {}
-    for scene in scene_ids:
-        scene_frames, scene_skipped, scene_masks = _scene_frames(split_dir / f"{scene:06d}", scene)
-        frames += scene_frames
-        masks[scene] = scene_masks
-        for name, why in scene_skipped:
-            skipped.append(name)
-            notes.append(f"frame {name} skipped: {why}")
-
-    # The library: every object of the kept frames whose model file exists.
-    models_dir = bop_dir / "models"
-    info = _models_info(models_dir)
-    present, missing = {}, set()
-    for frame in frames:
-        for _, obj_id, _, _ in frame.gt:
-            if obj_id in present or obj_id in missing:
-                continue
-            mesh = models_dir / f"obj_{obj_id:06d}.ply"
-            if mesh.is_file():
-                present[obj_id] = mesh
-            else:
-                missing.add(obj_id)
-    for obj_id in sorted(missing):
-        message = (f"object {obj_id} has no model ({models_dir / f'obj_{obj_id:06d}.ply'}); "
-                   f"its instances are dropped")
-        warnings.warn(message, stacklevel=2)
-        notes.append(message)
-    library = [LibraryObject(i, f"obj_{i:06d}", present[i], units="mm",
-                             symmetric=_is_symmetric(info.get(i, {}))) for i in sorted(present)]
+    scan = scan_split(bop_dir, split, scenes)
+    frames, notes = scan.frames, list(scan.notes)
+    library = [LibraryObject(i, f"obj_{i:06d}", mesh, units="mm", symmetric=_is_symmetric(scan.info.get(i, {})))
+               for i, mesh in scan.present.items()]
+    plan = _shard_plan(frames, shard_size, scan.present)  # reads every colour image's header
 
     base = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "seed": None,
-        "source": {"bop_dir": str(bop_dir), "split": split, "scenes": scene_ids},
+        "source": {"bop_dir": str(bop_dir), "split": split, "scenes": scan.scene_ids},
         "settings": {"kind": "bop", "shard_size": shard_size, "n_keypoints": n_keypoints,
                      "visib_tolerance_mm": float(visib_tolerance_mm),
                      "depth_filled": "kpgen.datasets.holefill.fill_depth defaults"},
@@ -166,33 +221,39 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
     base["objects"] = library_entries(library, n_keypoints, renderer) if library else []
     models = {o.id: load_model(o.mesh, units="mm", name=o.name) for o in library}
     done = _resumable_shards(out_dir, old, base["objects"])
-    write_manifest(out_dir, dict(base, shards=done))
     shards, dropped = list(done), 0
-    plan = _shard_plan(frames, shard_size, models)
-    finished = sum(len(chunk) for chunk, _ in plan[:len(done)])
-    for chunk, max_instances in plan[len(done):]:
-        height, width = _image_size(chunk[0].rgb)
-        writer = ShardWriter(out_dir / shard_name(len(shards)), len(chunk), height, width, max_instances)
-        try:
-            for position, frame in enumerate(chunk):
-                sample, lost = _frame_sample(frame, models, renderer, visib_tolerance_mm)
-                dropped += lost
-                writer.write(position, sample)
-                finished += 1
-                if progress is not None:
-                    progress(finished, len(frames))
-        except BaseException:
-            writer.abort()
-            raise
-        shards.append(writer.close())
-        write_manifest(out_dir, dict(base, shards=shards))
+    write_manifest(out_dir, dict(base, shards=done))
+    try:
+        finished = sum(len(chunk) for chunk, _, _ in plan[:len(done)])
+        for chunk, max_instances, (height, width) in plan[len(done):]:
+            writer = ShardWriter(out_dir / shard_name(len(shards)), len(chunk), height, width, max_instances)
+            try:
+                for position, frame in enumerate(chunk):
+                    sample, lost = _frame_sample(frame, models, renderer, visib_tolerance_mm)
+                    if sample.rgb.shape[:2] != (height, width):
+                        raise InputError(f"image is {sample.rgb.shape[1]}x{sample.rgb.shape[0]}, its header "
+                                         f"said {width}x{height}", frame.rgb)
+                    dropped += lost
+                    writer.write(position, sample)
+                    finished += 1
+                    if progress is not None:
+                        progress(finished, len(frames))
+            except BaseException:
+                writer.abort()
+                raise
+            shards.append(writer.close())
+            write_manifest(out_dir, dict(base, shards=shards))
+    except BaseException:
+        if old is None and not shards:  # nothing of it complete: leave the folder as it was found
+            (out_dir / MANIFEST).unlink(missing_ok=True)
+        raise
     if done:
         notes.append(f"resumed: {len(done)} shard(s) already listed in {out_dir / MANIFEST} were kept")
     return {
         "out_dir": str(out_dir), "samples": sum(s["samples"] for s in shards), "shards": len(shards),
-        "shards_written": len(shards) - len(done), "shards_resumed": len(done), "scenes": scene_ids,
-        "objects": sorted(present), "frames_skipped": skipped, "instances_dropped": dropped,
-        "masks": masks, "notes": notes,
+        "shards_written": len(shards) - len(done), "shards_resumed": len(done), "scenes": scan.scene_ids,
+        "objects": sorted(scan.present), "frames_skipped": scan.skipped, "instances_dropped": dropped,
+        "masks": scan.masks, "notes": notes,
     }
 
 
@@ -234,11 +295,22 @@ def _resumable_shards(out_dir: Path, old: dict | None, objects: list) -> list:
     return done
 
 
+def _listing(names: list, most: int = 5) -> str:
+    names = sorted(names)
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
 def _scene_ids(split_dir: Path, scenes) -> list:
     if scenes is None:
-        ids = sorted(int(p.name) for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
+        entries = sorted(split_dir.iterdir())
+        ids = sorted(int(p.name) for p in entries if p.is_dir() and SCENE_NAME.fullmatch(p.name))
         if not ids:
-            raise InputError("split holds no scene folders (named by number, e.g. 000001)", split_dir)
+            numbered = [p.name for p in entries if p.is_dir() and p.name.isascii() and p.name.isdigit()]
+            found = (f"its numbered folders {_listing(numbered)} do not have six digits" if numbered else
+                     f"it holds {_listing([p.name + ('/' if p.is_dir() else '') for p in entries])}" if entries
+                     else "it is empty")
+            raise InputError(f"split holds no BOP scene folders (six-digit names such as 000001); {found}",
+                             split_dir)
         return ids
     ids = []
     for scene in scenes:
@@ -246,6 +318,8 @@ def _scene_ids(split_dir: Path, scenes) -> list:
             scene = int(scene)
         except (TypeError, ValueError):
             raise InputError(f"scene id {scene!r} is not a number", split_dir) from None
+        if not 0 <= scene <= 999999:
+            raise InputError(f"scene id {scene} is not a BOP scene id (0..999999)", split_dir)
         if not (split_dir / f"{scene:06d}").is_dir():
             raise InputError(f"no scene {scene} in split {split_dir.name!r}", split_dir / f"{scene:06d}")
         ids.append(scene)
@@ -257,8 +331,9 @@ def _read_json(path: Path):
         return json.loads(path.read_text())
     except FileNotFoundError:
         raise InputError("file not found", path) from None
-    except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise InputError(f"cannot read JSON ({error})", path) from None
+    except (OSError, ValueError, RecursionError) as error:  # UnicodeDecodeError is a ValueError
+        reason = error.strerror if isinstance(error, OSError) and error.strerror else str(error)[:200]
+        raise InputError(f"cannot read JSON ({reason})", path) from None
 
 
 def _image_table(path: Path) -> dict:
@@ -268,20 +343,25 @@ def _image_table(path: Path) -> dict:
         raise InputError("expected an object keyed by image id", path)
     table = {}
     for key, value in doc.items():
-        try:
-            table[int(key)] = value
-        except ValueError:
-            raise InputError(f"key {key!r} is not an image id", path) from None
+        if not re.fullmatch(r"[0-9]{1,9}", key):
+            raise InputError(f"key {key!r} is not an image id", path)
+        table[int(key)] = value
     return table
 
 
 def _numbers(value, count: int, what: str, path: Path, where: str) -> np.ndarray:
-    try:
-        array = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        array = None
-    if array is None or array.size != count or not np.all(np.isfinite(array)):
-        raise InputError(f"{where}: {what} must be {count} finite numbers, got {value!r}", path)
+    """``value`` as (count,) float64; `InputError` unless it is ``count`` finite numbers that
+    a float32 holds (shards store them as float32)."""
+    array = None
+    if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        try:
+            array = np.asarray(value, dtype=np.float64).reshape(-1)
+        except OverflowError:
+            array = None
+    if array is None or array.size != count or not np.all(np.abs(array) <= FLOAT32_MAX):
+        shown = repr(value)
+        raise InputError(f"{where}: {what} must be {count} finite numbers, got "
+                         f"{shown[:120] + '...' if len(shown) > 120 else shown}", path)
     return array
 
 
@@ -291,6 +371,55 @@ def _find_file(folder: Path, stem: str, suffixes) -> Path | None:
         if path.is_file():
             return path
     return None
+
+
+def _camera(camera, im_id: int, path: Path) -> np.ndarray:
+    """K (3,3) float64 of a scene_camera.json entry, checked."""
+    if not isinstance(camera, dict) or "cam_K" not in camera:
+        raise InputError(f"image {im_id}: no cam_K", path)
+    K = _numbers(camera["cam_K"], 9, "cam_K", path, f"image {im_id}").reshape(3, 3)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and np.array_equal(K[2], [0, 0, 1])):
+        raise InputError(f"image {im_id}: cam_K {K.reshape(-1).tolist()} is not a camera matrix "
+                         f"[fx, 0, cx, 0, fy, cy, 0, 0, 1] with fx, fy > 0", path)
+    return K
+
+
+def _depth_scale(camera: dict, im_id: int, path: Path) -> float:
+    if "depth_scale" not in camera:
+        raise InputError(f"image {im_id}: no depth_scale (millimetres per depth image unit, which "
+                         f"BOP gives for every image with depth)", path)
+    scale = camera["depth_scale"]
+    if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not 0 < scale < 1e6:
+        raise InputError(f"image {im_id}: depth_scale must be a positive number (mm per unit), got {scale!r}",
+                         path)
+    return float(scale)
+
+
+def _instance(entry, where: str, path: Path) -> tuple:
+    """(obj_id, R (3,3), t (3,) mm) of a scene_gt.json entry, checked."""
+    if not isinstance(entry, dict) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= set(entry):
+        raise InputError(f"{where}: needs cam_R_m2c, cam_t_m2c and obj_id", path)
+    obj_id = entry["obj_id"]
+    if not isinstance(obj_id, int) or isinstance(obj_id, bool) or not 1 <= obj_id <= 255:
+        raise InputError(f"{where}: obj_id must be an integer in 1..255, got {obj_id!r}", path)
+    R = _numbers(entry["cam_R_m2c"], 9, "cam_R_m2c", path, where).reshape(3, 3)
+    off = float(np.abs(R @ R.T - np.eye(3)).max())
+    if off > ROTATION_TOLERANCE or np.linalg.det(R) <= 0:
+        raise InputError(f"{where}: cam_R_m2c is not a rotation matrix (R R^T differs from I by {off:.3g}, "
+                         f"det {np.linalg.det(R):.3g})", path)
+    t = _numbers(entry["cam_t_m2c"], 3, "cam_t_m2c", path, where)
+    return obj_id, R, t
+
+
+def _instance_info(entry, where: str, path: Path):
+    if not isinstance(entry, dict) or "visib_fract" not in entry or "bbox_visib" not in entry:
+        raise InputError(f"{where}: needs visib_fract and bbox_visib", path)
+    box = _numbers(entry["bbox_visib"], 4, "bbox_visib", path, where).round()
+    if box.min() < -1 or box.max() >= 2 ** 31 - 1:
+        raise InputError(f"{where}: bbox_visib {entry['bbox_visib']} is not a box [x, y, w, h] of pixels", path)
+    visib = entry["visib_fract"]
+    if not isinstance(visib, (int, float)) or isinstance(visib, bool) or not 0 <= visib <= 1:
+        raise InputError(f"{where}: visib_fract must be a fraction in [0, 1], got {visib!r}", path)
 
 
 def _scene_frames(scene_dir: Path, scene: int):
@@ -312,37 +441,19 @@ def _scene_frames(scene_dir: Path, scene: int):
     for im_id in sorted(cameras):
         name = f"{scene:06d}/{im_id:06d}"
         camera = cameras[im_id]
-        if not isinstance(camera, dict) or "cam_K" not in camera:
-            raise InputError(f"image {im_id}: no cam_K", camera_path)
-        K = _numbers(camera["cam_K"], 9, "cam_K", camera_path, f"image {im_id}").reshape(3, 3)
-        scale = camera.get("depth_scale", 1.0)
-        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0:
-            raise InputError(f"image {im_id}: depth_scale must be a positive number, got {scale!r}", camera_path)
+        K = _camera(camera, im_id, camera_path)
         entries = gt_table.get(im_id, [])
         if not isinstance(entries, list):
             raise InputError(f"image {im_id}: expected a list of instances", gt_path)
-        gt = []
-        for index, entry in enumerate(entries):
-            where = f"image {im_id}, instance {index}"
-            if not isinstance(entry, dict) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= set(entry):
-                raise InputError(f"{where}: needs cam_R_m2c, cam_t_m2c and obj_id", gt_path)
-            obj_id = entry["obj_id"]
-            if not isinstance(obj_id, int) or isinstance(obj_id, bool) or not 1 <= obj_id <= 255:
-                raise InputError(f"{where}: obj_id must be an integer in 1..255, got {obj_id!r}", gt_path)
-            R = _numbers(entry["cam_R_m2c"], 9, "cam_R_m2c", gt_path, where).reshape(3, 3)
-            t = _numbers(entry["cam_t_m2c"], 3, "cam_t_m2c", gt_path, where)
-            gt.append((index, obj_id, R, t))
+        gt = [(index, *_instance(entry, f"image {im_id}, instance {index}", gt_path))
+              for index, entry in enumerate(entries)]
         gt_info = None
         if info_table is not None:
             gt_info = info_table.get(im_id)
             if not isinstance(gt_info, list) or len(gt_info) != len(gt):
                 raise InputError(f"image {im_id}: expected {len(gt)} entries like {gt_path.name}", info_path)
             for index, entry in enumerate(gt_info):
-                if not isinstance(entry, dict) or "visib_fract" not in entry or "bbox_visib" not in entry:
-                    raise InputError(f"image {im_id}, instance {index}: needs visib_fract and bbox_visib",
-                                     info_path)
-                _numbers(entry["bbox_visib"], 4, "bbox_visib", info_path, f"image {im_id}, instance {index}")
-                _numbers(entry["visib_fract"], 1, "visib_fract", info_path, f"image {im_id}, instance {index}")
+                _instance_info(entry, f"image {im_id}, instance {index}", info_path)
         rgb = _find_file(rgb_dir, f"{im_id:06d}", IMAGE_SUFFIXES)
         depth = _find_file(depth_dir, f"{im_id:06d}", DEPTH_SUFFIXES) if depth_dir.is_dir() else None
         if rgb is None:
@@ -351,8 +462,8 @@ def _scene_frames(scene_dir: Path, scene: int):
         if depth is None:
             skipped.append((name, f"no depth image ({depth_dir / f'{im_id:06d}.png'})"))
             continue
-        frames.append(_Frame(scene, im_id, rgb, depth, {"K": K, "depth_scale": float(scale)}, gt, gt_info,
-                             mask_dir))
+        scale = _depth_scale(camera, im_id, camera_path)
+        frames.append(_Frame(scene, im_id, rgb, depth, {"K": K, "depth_scale": scale}, gt, gt_info, mask_dir))
     return frames, skipped, "mask_visib" if mask_dir is not None else "rendered"
 
 
@@ -365,10 +476,10 @@ def _models_info(models_dir: Path) -> dict:
     doc = _read_json(path)
     if not isinstance(doc, dict):
         raise InputError("expected an object keyed by object id", path)
-    try:
-        return {int(k): v if isinstance(v, dict) else {} for k, v in doc.items()}
-    except ValueError:
-        raise InputError("keys must be object ids", path) from None
+    for key in doc:
+        if not re.fullmatch(r"[0-9]{1,9}", key):
+            raise InputError(f"key {key!r} is not an object id", path)
+    return {int(k): v if isinstance(v, dict) else {} for k, v in doc.items()}
 
 
 def _is_symmetric(info: dict) -> bool:
@@ -376,14 +487,89 @@ def _is_symmetric(info: dict) -> bool:
                 or info.get("kpgen_symmetric"))
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+@contextmanager
+def _stderr_captured():
+    """What C libraries (libpng, libtiff, OpenCV's log) print on file descriptor 2 meanwhile,
+    caught instead of shown: yields a list that gets the lines."""
+    lines = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with tempfile.TemporaryFile() as capture:
+            os.dup2(capture.fileno(), 2)
+            try:
+                yield lines
+            finally:
+                os.dup2(saved, 2)
+                capture.seek(0)
+                lines += [line.strip() for line in capture.read().decode("utf-8", "replace").splitlines()
+                          if line.strip()]
+    finally:
+        os.close(saved)
+
+
+def read_image(path, flags: int = cv2.IMREAD_UNCHANGED, what: str = "image") -> np.ndarray:
+    """The image file ``path`` decoded by OpenCV with ``flags``; `InputError` naming it when it
+    is missing, unreadable or undecodable (a truncated or damaged PNG), with the decoder's
+    own words, which are not printed."""
+    path = Path(path)
+    try:
+        data = np.frombuffer(path.read_bytes(), np.uint8)
+    except FileNotFoundError:
+        raise InputError(f"no such {what} file", path) from None
+    except OSError as error:
+        raise InputError(f"cannot read {what} ({error.strerror or error})", path) from None
+    if not data.size:
+        raise InputError(f"{what} file is empty", path)
+    with _stderr_captured() as said:
+        try:
+            image = cv2.imdecode(data, flags)
+        except cv2.error as error:
+            image, said = None, [str(error).strip().splitlines()[-1]]
     if image is None:
-        raise InputError("cannot read image", path)
+        reason = "; ".join(dict.fromkeys(said)) or "not an image format OpenCV reads"
+        raise InputError(f"cannot decode {what}, it is damaged or not an image ({reason[:200]})", path)
+    return image
+
+
+def encode_image(path, image: np.ndarray) -> bytes:
+    """``image`` encoded as ``path``'s suffix says (.png, .jpg, ...); `InputError` naming it."""
+    try:
+        ok, data = cv2.imencode(Path(path).suffix or ".png", image)
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise InputError(f"cannot encode a {image.dtype} {image.shape} image as {Path(path).suffix}", path)
+    return data.tobytes()
+
+
+def write_image(path, image: np.ndarray):
+    """Write ``image`` (OpenCV channel order) to ``path`` whole or not at all: encoded first,
+    then written to a temporary sibling and renamed; `InputError` naming ``path`` when that
+    fails (a full disk, a folder that is not there), the file there before left unchanged."""
+    path = Path(path)
+    data = encode_image(path, image)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"cannot write image ({os_reason(error)})", path) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    image = read_image(path, cv2.IMREAD_UNCHANGED, "colour image")
     if image.dtype == np.uint16:
         image = (image.astype(np.float64) / 257.0).round().astype(np.uint8)
     elif image.dtype != np.uint8:
-        raise InputError(f"unsupported image type {image.dtype}", path)
+        raise InputError(f"unsupported colour image type {image.dtype}", path)
     if image.ndim == 2:
         return np.repeat(image[..., None], 3, axis=2)
     if image.shape[2] == 1:
@@ -393,15 +579,25 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 def _read_depth_mm(path: Path, scale: float) -> np.ndarray:
     """(H,W) uint16 mm: the image times depth_scale, rounded and clipped."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputError("cannot read depth image", path)
+    raw = read_image(path, cv2.IMREAD_UNCHANGED, "depth image")
     if raw.ndim != 2:
         raise InputError(f"depth image must have one channel, has shape {raw.shape}", path)
     if scale == 1.0 and raw.dtype == np.uint16:
         return raw
-    mm = np.nan_to_num(raw.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0) * scale
-    return np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+    with np.errstate(over="ignore", invalid="ignore"):
+        mm = np.nan_to_num(raw.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0) * scale
+        return np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+
+
+def read_frame(frame: _Frame) -> tuple:
+    """(rgb (H,W,3) uint8, depth (H,W) uint16 mm) of a frame of `scan_split`; `InputError`
+    naming the image that cannot be decoded or whose size differs from the other's."""
+    rgb = _read_rgb(frame.rgb)
+    depth = _read_depth_mm(frame.depth, frame.camera["depth_scale"])
+    if depth.shape != rgb.shape[:2]:
+        raise InputError(f"depth image is {depth.shape[1]}x{depth.shape[0]}, colour image "
+                         f"{rgb.shape[1]}x{rgb.shape[0]}", frame.depth)
+    return rgb, depth
 
 
 def _image_size(path: Path) -> tuple:
@@ -409,35 +605,35 @@ def _image_size(path: Path) -> tuple:
     from PIL import Image
 
     try:
-        with Image.open(path) as image:
-            return image.size[1], image.size[0]
-    except OSError as error:
-        raise InputError(f"cannot read image ({error})", path) from None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # only the header is read
+            with Image.open(path) as image:
+                return image.size[1], image.size[0]
+    except (OSError, SyntaxError, ValueError, EOFError, struct.error, Image.DecompressionBombError) as error:
+        # Pillow's words for damaged headers: SyntaxError "broken PNG file", ...
+        raise InputError(f"cannot read the image's header, it is damaged or not an image ({error})", path) from None
 
 
-def _shard_plan(frames: list, shard_size: int, models: dict) -> list:
-    """(frames, most instances) of each shard: runs of at most ``shard_size`` consecutive
-    frames of one image size, so that every shard is streamed to disk frame by frame."""
+def _shard_plan(frames: list, shard_size: int, models) -> list:
+    """(frames, most instances, (height, width)) of each shard: runs of at most
+    ``shard_size`` consecutive frames of one image size, so that every shard is streamed to
+    disk frame by frame. ``models``: the object ids with a model."""
     plan, chunk, size = [], [], None
     for frame in frames:
         frame_size = _image_size(frame.rgb)
         if chunk and (len(chunk) == shard_size or frame_size != size):
-            plan.append(chunk)
+            plan.append((chunk, size))
             chunk = []
         chunk.append(frame)
         size = frame_size
     if chunk:
-        plan.append(chunk)
-    return [(c, max(sum(g[1] in models for g in f.gt) for f in c)) for c in plan]
+        plan.append((chunk, size))
+    return [(c, max(sum(g[1] in models for g in f.gt) for f in c), s) for c, s in plan]
 
 
 def _frame_sample(frame: _Frame, models: dict, renderer, tolerance_mm: float):
     """(Sample, number of instances dropped for want of a model) of one frame."""
-    rgb = _read_rgb(frame.rgb)
-    depth = _read_depth_mm(frame.depth, frame.camera["depth_scale"])
-    if depth.shape != rgb.shape[:2]:
-        raise InputError(f"depth image is {depth.shape[1]}x{depth.shape[0]}, colour image "
-                         f"{rgb.shape[1]}x{rgb.shape[0]}", frame.depth)
+    rgb, depth = read_frame(frame)
     height, width = depth.shape
     K = frame.camera["K"]
     kept = [g for g in frame.gt if g[1] in models]
@@ -453,9 +649,7 @@ def _frame_sample(frame: _Frame, models: dict, renderer, tolerance_mm: float):
     if frame.mask_visib is not None:
         for k, (index, _, _, _) in enumerate(kept, 1):
             path = frame.mask_visib / f"{frame.image:06d}_{index:06d}.png"
-            mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            if mask is None:
-                raise InputError("cannot read mask", path)
+            mask = read_image(path, cv2.IMREAD_GRAYSCALE, "mask")
             if mask.shape != (height, width):
                 raise InputError(f"mask is {mask.shape[1]}x{mask.shape[0]}, image {width}x{height}", path)
             instance[(mask > 0) & (instance == 0)] = k
@@ -632,6 +826,17 @@ def export_bop(dataset_dir, bop_dir, split: str = "test", renderer=None, keypoin
         if bop_dir.exists():
             bop_dir.rmdir()
         os.replace(tmp, bop_dir)
+    except OSError as error:  # a folder not made, the rename refused
+        shutil.rmtree(tmp, ignore_errors=True)
+        where = Path(error.filename) if error.filename else bop_dir
+        raise InputError(f"cannot write ({os_reason(error)}); nothing was exported", _final(where, tmp, bop_dir)) \
+            from None
+    except InputError as error:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if error.path and Path(error.path).is_relative_to(tmp):  # a file of the export not written
+            raise InputError(f"{error.problem}; nothing was exported", _final(Path(error.path), tmp, bop_dir)) \
+                from None
+        raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -644,13 +849,26 @@ def _f32(value) -> float:
     return float(str(np.float32(value)))
 
 
+def _final(path: Path, tmp: Path, bop_dir: Path) -> Path:
+    """Where ``path``, a file of the export's temporary folder, was to end up."""
+    return bop_dir / path.relative_to(tmp) if path.is_relative_to(tmp) else path
+
+
+def _write_bytes(path: Path, data: bytes):
+    """Write ``data`` to ``path``; `InputError` naming it when that fails (a full disk)."""
+    try:
+        with open(path, "wb") as handle:
+            handle.write(data)
+    except OSError as error:
+        raise InputError(f"cannot write file ({os_reason(error)})", path) from None
+
+
 def _imwrite(path: Path, image: np.ndarray):
-    if not cv2.imwrite(str(path), image):
-        raise InputError("cannot write image", path)
+    _write_bytes(path, encode_image(path, image))
 
 
 def _write_json(path: Path, content):
-    path.write_text(json.dumps(content, indent=1, sort_keys=True) + "\n")
+    _write_bytes(path, (json.dumps(content, indent=1, sort_keys=True) + "\n").encode())
 
 
 def _write_keypoints(folder: Path, name: str, ply: Path, model, entry: dict, dataset_dir):
@@ -667,8 +885,8 @@ def _write_keypoints(folder: Path, name: str, ply: Path, model, entry: dict, dat
         "keypoints": [{"xyz": p.tolist()} for p in keypoints],
         "center": model.center.tolist(), "radius": model.radius, "corners": model.corners.tolist(),
     }
-    (folder / f"{name}_{len(keypoints)}_kps.txt").write_text(points_text(keypoints))
-    (folder / f"{name}_keypoints.json").write_text(json.dumps(record, indent=1) + "\n")
+    _write_bytes(folder / f"{name}_{len(keypoints)}_kps.txt", points_text(keypoints).encode())
+    _write_bytes(folder / f"{name}_keypoints.json", (json.dumps(record, indent=1) + "\n").encode())
 
 
 def write_model_ply(path, model) -> list:
@@ -727,10 +945,7 @@ def write_model_ply(path, model) -> list:
     header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
     face_data = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     face_data["n"], face_data["i"] = 3, faces
-    with open(path, "wb") as handle:
-        handle.write(("\n".join(header) + "\n").encode("ascii", "replace"))
-        handle.write(data.tobytes())
-        handle.write(face_data.tobytes())
+    _write_bytes(path, ("\n".join(header) + "\n").encode("ascii", "replace") + data.tobytes() + face_data.tobytes())
     return notes
 
 

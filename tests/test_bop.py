@@ -56,9 +56,7 @@ def lmo(tmp_path_factory, renderer):
                  for i in (1, 5, 9)}
     out = mirror.parent / "dataset"
     calls = []
-    with pytest.warns(UserWarning, match="has no model") as record:
-        summary = from_bop(mirror, "test", out, renderer=renderer, progress=lambda *a: calls.append(a))
-    assert len([w for w in record if "has no model" in str(w.message)]) == 5  # once per object id
+    summary = from_bop(mirror, "test", out, renderer=renderer, progress=lambda *a: calls.append(a))
     assert calls == [(1, 1)]
     return {"summary": summary, "dataset": Dataset(out), "keypoints": keypoints}
 
@@ -123,7 +121,7 @@ def test_lmo_skips_frames_without_depth_and_drops_instances_without_models(lmo):
     for frame in ("000008", "000017", "000027"):
         assert any(frame in note and "no depth" in note for note in summary["notes"])
     missing = [n for n in summary["notes"] if "has no model" in n]
-    assert len(missing) == 5  # one per object id: 6, 8, 10, 11, 12
+    assert len(missing) == 5  # one per object id: 6, 8, 10, 11, 12 (a note, not a Python warning)
     assert summary["instances_dropped"] == 5 and summary["objects"] == [1, 5, 9]
     assert summary["masks"] == {2: "rendered"}
 
@@ -145,11 +143,10 @@ def test_rerun_resumes_and_refuses_another_dataset(lmo, renderer, tmp_path):
     out = lmo["dataset"].folder
     before = (out / shard_name(0)).read_bytes()
     source = lmo["dataset"].manifest["source"]["bop_dir"]
-    with pytest.warns(UserWarning):
-        summary = from_bop(source, "test", out, renderer=renderer)
+    summary = from_bop(source, "test", out, renderer=renderer)
     assert summary["shards_resumed"] == 1 and summary["shards_written"] == 0
     assert (out / shard_name(0)).read_bytes() == before
-    with pytest.warns(UserWarning), pytest.raises(InputError, match="another dataset"):
+    with pytest.raises(InputError, match="another dataset"):
         from_bop(source, "test", out, shard_size=7, renderer=renderer)
 
 
