@@ -221,27 +221,72 @@ class GroupModes:
     labels: torch.Tensor
 
 
-def grouped_mean_shift(points, groups=None, bandwidth: float = DEFAULT_BANDWIDTH, iterations: int = 30,
-                       seeds=None, weights=None, max_seeds: int = 64, min_seed_count: int = 1,
-                       merge_radius: float | None = None, min_support: int = 1, grid: float | None = 0.25,
-                       refine_iterations: int = 5, tol: float = 1e-6, chunk: int = DEFAULT_CHUNK) -> GroupModes:
+@dataclass(frozen=True)
+class MeanShiftOptions:
+    """How `grouped_mean_shift` searches; lengths in metres."""
+
+    bandwidth: float = DEFAULT_BANDWIDTH
+    iterations: int = 30  # most steps of the seeds over the voxel centroids
+    max_seeds: int = 64  # seeds per group: the most populated voxels of side bandwidth
+    min_seed_count: int = 1  # points a seed voxel must hold
+    merge_radius: float | None = None  # converged seeds closer than this merge (None: bandwidth)
+    min_support: int = 1  # modes with fewer points within one bandwidth are dropped, but the densest
+    grid: float | None = 0.25  # side of the pre-clustering voxels in bandwidths (None or 0: none)
+    refine_iterations: int = 5  # exact steps over all points of the group
+    tol: float = 1e-6  # a seed that moved less than this has converged
+    chunk: int = DEFAULT_CHUNK  # most elements of one kernel block
+
+
+@dataclass(frozen=True)
+class _Groups:
+    """Points (N,3) centred per group on its weighted mean ``origin`` (G,3); groups (N,);
+    weights (N,) or None; ``order`` sorts the points by group; ``full`` (G,n,3), ``valid``
+    (G,n) and ``full_weights`` (G,n) hold them padded per group."""
+
+    centred: torch.Tensor
+    groups: torch.Tensor
+    weights: torch.Tensor | None
+    origin: torch.Tensor
+    order: torch.Tensor
+    full: torch.Tensor
+    valid: torch.Tensor
+    full_weights: torch.Tensor
+
+    @property
+    def count(self) -> int:
+        return self.origin.shape[0]
+
+
+def grouped_mean_shift(points, groups=None, options: MeanShiftOptions = MeanShiftOptions(), seeds=None,
+                       weights=None) -> GroupModes:
     """Gaussian-kernel MeanShift of points (N,3) m in independent groups (N,) int64 in [0, G)
     (None: one group), all groups in the same batched tensor operations; never O(N^2).
 
-    Method: (1) voxel-grid pre-clustering: within each group the points become the weighted
-    centroids of voxels of side ``grid * bandwidth`` (``grid`` None or 0: the points
-    themselves), U voxels; (2) seeds: the centroids of the voxels of side ``bandwidth`` holding
-    at least ``min_seed_count`` points, the ``max_seeds`` most populated of each group (or, for
-    one group, ``seeds``: an int S = S strided points, or (S,3) start positions); (3) seeds move
-    over the voxel centroids for at most ``iterations`` steps, stopping once all moved less than
-    ``tol`` m; (4) converged seeds within ``merge_radius`` (default ``bandwidth``) merge,
-    densest first (`non_maximum_suppression`); (5) each mode takes ``refine_iterations`` exact
-    steps over all points of its group, so modes are fixed points of the full-data MeanShift;
-    (6) support and nearest-mode labels over all points; modes with fewer than ``min_support``
+    Method (settings in ``options``): (1) voxel-grid pre-clustering: within each group the
+    points become the weighted centroids of voxels of side ``grid * bandwidth``, U voxels;
+    (2) seeds: the centroids of the voxels of side ``bandwidth`` holding at least
+    ``min_seed_count`` points, the ``max_seeds`` most populated of each group (or, for one
+    group, ``seeds``: an int S = S strided points, or (S,3) start positions); (3) seeds move
+    over the voxel centroids for at most ``iterations`` steps, stopping once all moved less
+    than ``tol``; (4) converged seeds within ``merge_radius`` merge, densest first
+    (`non_maximum_suppression`); (5) each mode takes ``refine_iterations`` exact steps over
+    all points of its group, so modes are fixed points of the full-data MeanShift; (6)
+    support and nearest-mode labels over all points; modes with fewer than ``min_support``
     points within one bandwidth are dropped, except the densest of each group. Kernel blocks
     hold at most ``chunk`` elements: memory O(G S U) and O(G M n) in blocks (n the largest
-    group, S seeds, M modes), never N x N.
+    group, S seeds, M modes), never N x N. Optional point ``weights`` (N,).
     """
+    o = options
+    g = _centred_groups(points, groups, weights)
+    coarse, mass = _coarse_points(g, o)
+    start, start_valid = _start_seeds(g, seeds, o)
+    moved, density = _shift_blocks(start, coarse, mass, o.bandwidth, o.iterations, o.tol, o.chunk)
+    modes, valid = _merged_modes(moved, density, start_valid, o)
+    modes, density = _shift_blocks(modes, g.full, g.full_weights, o.bandwidth, o.refine_iterations, o.tol, o.chunk)
+    return _supported_modes(g, modes, valid, density, o)
+
+
+def _centred_groups(points, groups, weights) -> _Groups:
     points = _tensor(points)
     if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] == 0:
         raise ValueError(f"points must be (N,3) with N > 0, got {tuple(points.shape)}")
@@ -253,67 +298,73 @@ def grouped_mean_shift(points, groups=None, bandwidth: float = DEFAULT_BANDWIDTH
     n_groups = int(groups.max()) + 1
     w = None if weights is None else _tensor(weights, dev, dt).reshape(-1)
     wf = torch.ones(n_pts, dtype=dt, device=dev) if w is None else w
-    mass_g = torch.zeros(n_groups, dtype=dt, device=dev).index_add_(0, groups, wf)
+    mass = torch.zeros(n_groups, dtype=dt, device=dev).index_add_(0, groups, wf)
     origin = torch.zeros((n_groups, 3), dtype=dt, device=dev).index_add_(0, groups, points * wf[:, None])
-    origin = origin / mass_g.clamp_min(1e-30)[:, None]
+    origin = origin / mass.clamp_min(1e-30)[:, None]
     centred = points - origin[groups]
-
-    # (1) pre-clustering and the padded point sets
     order = torch.argsort(groups, stable=True)
-    full, full_valid = _pad(centred[order], groups[order], n_groups)
-    full_w, _ = _pad(wf[order], groups[order], n_groups)
-    if grid:
-        coarse, mass, cgroup = _voxels(centred, groups, grid * bandwidth, w)
-        coarse, _ = _pad(coarse, cgroup, n_groups)
-        mass, _ = _pad(mass, cgroup, n_groups)
-    else:
-        coarse, mass = full, full_w
-    # (2) seeds
+    full, valid = _pad(centred[order], groups[order], n_groups)
+    full_weights, _ = _pad(wf[order], groups[order], n_groups)
+    return _Groups(centred, groups, w, origin, order, full, valid, full_weights)
+
+
+def _coarse_points(g: _Groups, o: MeanShiftOptions) -> tuple:
+    """(1) The voxel centroids (G,U,3) and their mass (G,U) that the seeds move over."""
+    if not o.grid:
+        return g.full, g.full_weights
+    coarse, mass, cgroup = _voxels(g.centred, g.groups, o.grid * o.bandwidth, g.weights)
+    coarse, _ = _pad(coarse, cgroup, g.count)
+    mass, _ = _pad(mass, cgroup, g.count)
+    return coarse, mass
+
+
+def _start_seeds(g: _Groups, seeds, o: MeanShiftOptions) -> tuple:
+    """(2) Start positions (G,S,3), centred, and their validity (G,S)."""
+    dev = g.centred.device
     if seeds is None:
-        s_pts, s_cnt, s_grp = _voxels(centred, groups, bandwidth, None)
-        top = _top_per_group(s_cnt, s_grp, n_groups, max_seeds)
+        s_pts, s_cnt, s_grp = _voxels(g.centred, g.groups, o.bandwidth, None)
+        top = _top_per_group(s_cnt, s_grp, g.count, o.max_seeds)
         s_pts, s_cnt, s_grp = s_pts[top], s_cnt[top], s_grp[top]
-        start, s_valid = _pad(s_pts, s_grp, n_groups)
-        s_cnt, _ = _pad(s_cnt, s_grp, n_groups)
-        s_valid &= (s_cnt >= min_seed_count) | (torch.arange(start.shape[1], device=dev) == 0)[None]
+        start, valid = _pad(s_pts, s_grp, g.count)
+        s_cnt, _ = _pad(s_cnt, s_grp, g.count)
+        valid &= (s_cnt >= o.min_seed_count) | (torch.arange(start.shape[1], device=dev) == 0)[None]
+        return start, valid
+    if g.count != 1:
+        raise ValueError("explicit seeds work with one group only")
+    if isinstance(seeds, int):
+        start = strided_seeds(g.centred, seeds)
     else:
-        if n_groups != 1:
-            raise ValueError("explicit seeds work with one group only")
-        if isinstance(seeds, int):
-            start = strided_seeds(centred, seeds)
-        else:
-            start = _tensor(seeds, dev, dt).reshape(-1, 3) - origin[0]
-        start = start[None]
-        s_valid = torch.ones(start.shape[:2], dtype=torch.bool, device=dev)
-    # (3) shift, (4) merge
-    moved, density = _shift_blocks(start, coarse, mass, bandwidth, iterations, tol, chunk)
-    density = torch.where(s_valid, density, torch.full_like(density, -1.0))
-    keep = non_maximum_suppression(moved, density, s_valid, bandwidth if merge_radius is None else merge_radius)
+        start = _tensor(seeds, dev, g.centred.dtype).reshape(-1, 3) - g.origin[0]
+    start = start[None]
+    return start, torch.ones(start.shape[:2], dtype=torch.bool, device=dev)
+
+
+def _merged_modes(moved: torch.Tensor, density: torch.Tensor, valid: torch.Tensor, o: MeanShiftOptions):
+    """(4) The converged seeds that survive merging, densest first: modes (G,M,3), valid (G,M)."""
+    density = torch.where(valid, density, torch.full_like(density, -1.0))
+    keep = non_maximum_suppression(moved, density, valid, o.bandwidth if o.merge_radius is None else o.merge_radius)
     rank = torch.argsort(torch.where(keep, density, torch.full_like(density, -2.0)), dim=1, descending=True,
                          stable=True)
-    width = max(1, int(keep.sum(1).max()))
-    rank = rank[:, :width]
-    modes = torch.gather(moved, 1, rank.unsqueeze(-1).expand(-1, -1, 3))
-    m_valid = torch.gather(keep, 1, rank)
-    # (5) refine on all points
-    modes, density = _shift_blocks(modes, full, full_w, bandwidth, refine_iterations, tol, chunk)
-    # (6) support, labels, dropping weak modes
-    support = _support(modes, m_valid, full, full_valid, bandwidth, chunk)
+    rank = rank[:, :max(1, int(keep.sum(1).max()))]
+    return torch.gather(moved, 1, rank.unsqueeze(-1).expand(-1, -1, 3)), torch.gather(keep, 1, rank)
+
+
+def _supported_modes(g: _Groups, modes: torch.Tensor, valid: torch.Tensor, density: torch.Tensor,
+                     o: MeanShiftOptions) -> GroupModes:
+    """(6) Drop weakly supported modes, label every point, move the valid modes to the front
+    (in density order) and back to the camera frame."""
+    dev, width = modes.device, modes.shape[1]
+    support = _support(modes, valid, g.full, g.valid, o.bandwidth, o.chunk)
     first = torch.arange(width, device=dev)[None] == 0
-    m_valid = m_valid & ((support >= min_support) | first)
-    nearest = _nearest(modes, m_valid, full, chunk)
-    # compact the valid modes to the front (they stay in density order)
-    rank = torch.argsort((~m_valid).to(torch.uint8), dim=1, stable=True)
+    valid = valid & ((support >= o.min_support) | first)
+    nearest = _nearest(modes, valid, g.full, o.chunk)
+    rank = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)
     remap = torch.empty_like(rank).scatter_(1, rank, torch.arange(width, device=dev).expand_as(rank))
-    modes = torch.gather(modes, 1, rank.unsqueeze(-1).expand(-1, -1, 3)) + origin[:, None]
-    density = torch.gather(density, 1, rank)
-    support = torch.gather(support, 1, rank)
-    m_valid = torch.gather(m_valid, 1, rank)
-    # labels back in the points' order
-    padded_labels = torch.gather(remap, 1, nearest)
-    labels = torch.empty(n_pts, dtype=torch.int64, device=dev)
-    labels[order] = padded_labels[full_valid]
-    return GroupModes(modes, m_valid, density, support, labels)
+    modes = torch.gather(modes, 1, rank.unsqueeze(-1).expand(-1, -1, 3)) + g.origin[:, None]
+    labels = torch.empty(g.centred.shape[0], dtype=torch.int64, device=dev)
+    labels[g.order] = torch.gather(remap, 1, nearest)[g.valid]
+    return GroupModes(modes, torch.gather(valid, 1, rank), torch.gather(density, 1, rank),
+                      torch.gather(support, 1, rank), labels)
 
 
 def _support(modes: torch.Tensor, m_valid: torch.Tensor, points: torch.Tensor, p_valid: torch.Tensor,
@@ -344,16 +395,12 @@ def _nearest(modes: torch.Tensor, m_valid: torch.Tensor, points: torch.Tensor, c
     return torch.cat(nearest, 1)
 
 
-def mean_shift(points, bandwidth: float = DEFAULT_BANDWIDTH, iterations: int = 30, seeds=None,
-               weights=None, max_seeds: int = 64, merge_radius: float | None = None,
-               min_support: int = 1, **kwargs) -> MeanShiftResult:
+def mean_shift(points, seeds=None, weights=None, **options) -> MeanShiftResult:
     """Gaussian-kernel MeanShift of points (N,3) m without an N x N matrix: the modes, the
-    densest one first, their density and support and each point's nearest mode. Method and
-    options as `grouped_mean_shift` (one group): voxel-grid pre-clustering of cell
-    bandwidth/4, voxel-grid seeds (or ``seeds``: an int S of strided points, or (S,3) start
-    positions), merging, exact refinement on all points. Works on the device of ``points``."""
-    r = grouped_mean_shift(points, None, bandwidth, iterations, seeds, weights, max_seeds,
-                           merge_radius=merge_radius, min_support=min_support, **kwargs)
+    densest one first, their density and support and each point's nearest mode. Method as
+    `grouped_mean_shift` (one group), ``options`` the fields of `MeanShiftOptions`; ``seeds``
+    an int S of strided points or (S,3) start positions. Works on the device of ``points``."""
+    r = grouped_mean_shift(points, None, MeanShiftOptions(**options), seeds, weights)
     v = r.valid[0]
     return MeanShiftResult(r.modes[0, 0], r.modes[0][v], r.density[0][v], r.support[0][v], r.labels)
 
@@ -454,18 +501,18 @@ def vote_instances(points, keypoint_offsets, center_offsets, masks, bandwidth: f
 
 
 def cluster_centers(votes, bandwidth: float = DEFAULT_BANDWIDTH, min_support: int = 1,
-                    groups=None, **kwargs) -> torch.Tensor:
+                    groups=None, **options) -> torch.Tensor:
     """Instance labels (N,) int64 of centre votes (N,3) m: MeanShift modes of the votes
     (`grouped_mean_shift`: modes closer than ``bandwidth`` merge, modes with fewer than
     ``min_support`` votes within one bandwidth are dropped) and each vote takes its nearest
     mode, label 0 the densest. Separates the instances of one class; with ``groups`` (N,)
     (e.g. the class of each vote) the groups are clustered independently in one batched call
-    and labels count within each group."""
-    kwargs.setdefault("min_seed_count", max(1, min_support // 4))
-    kwargs.setdefault("tol", 1e-4)  # labels need no micrometres
-    kwargs.setdefault("refine_iterations", 2)
-    kwargs.setdefault("iterations", 15)
-    return grouped_mean_shift(votes, groups, bandwidth, min_support=min_support, **kwargs).labels
+    and labels count within each group. ``options`` override fields of `MeanShiftOptions`;
+    the defaults here are coarser than its own, since labels need no micrometres."""
+    settings = {"min_seed_count": max(1, min_support // 4), "tol": 1e-4, "refine_iterations": 2,
+                "iterations": 15, **options}
+    return grouped_mean_shift(votes, groups, MeanShiftOptions(bandwidth, min_support=min_support,
+                                                              **settings)).labels
 
 
 def instances_from_predictions(points, seg_labels, center_offsets, keypoint_offsets=None,
@@ -478,8 +525,8 @@ def instances_from_predictions(points, seg_labels, center_offsets, keypoint_offs
     with at least ``min_points`` points are clustered with `cluster_centers`, all classes in
     one batched MeanShift; each cluster of at least ``min_points`` points is one instance.
     ``keypoint_offsets`` (K,N,3) is accepted for call-site symmetry with `vote_instances` and
-    not used (instances come from the centre votes, as in FFB6D). Keyword arguments go to
-    `grouped_mean_shift`. Returns a list of (class_id int, point_mask (N,) bool tensor),
+    not used (instances come from the centre votes, as in FFB6D). Keyword arguments are
+    `MeanShiftOptions` fields for `cluster_centers`. Returns a list of (class_id int, point_mask (N,) bool tensor),
     classes in increasing order, within a class the densest instance first.
     """
     del keypoint_offsets
