@@ -30,8 +30,11 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # random_inputs, the tests' reference
 
 
 def _status_kib(field: str) -> int:
@@ -91,7 +94,7 @@ def _measure(fns: dict, runs: int, device: str) -> dict:
 def worker(name: str, device: str, runs: int) -> dict:
     from kpgen.model.config import FFB6DConfig
     from kpgen.model.ffb6d import FFB6D
-    from kpgen.model.inputs import random_inputs
+    from random_inputs import random_inputs
 
     cfg = FFB6DConfig.ycb() if name == "full" else FFB6DConfig.tiny()
     h, w = cfg.image_size

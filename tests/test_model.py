@@ -10,7 +10,8 @@ import torch
 
 from kpgen.model.config import FFB6DConfig
 from kpgen.model.ffb6d import FFB6D, OFFICIAL_YCB_PARAMETERS, describe, parameter_counts
-from kpgen.model.inputs import FFB6DInputs, random_inputs
+from kpgen.model.inputs import FFB6DInputs
+from random_inputs import random_inputs
 from kpgen.model.resnet import load_backbone, resnet34
 
 TINY_HW, TINY_N = (64, 80), 1024
