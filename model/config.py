@@ -2,8 +2,10 @@
 
 Presets:
 
-- ``FFB6DConfig.ycb()``: the official YCB-Video network (22 classes, 8 keypoints), 33,852,972
-  trainable parameters, like the official implementation (see ``kpgen.model.ffb6d``).
+- ``FFB6DConfig.ycb()``: the official YCB-Video network (22 classes, 8 keypoints): 33,857,132
+  trainable parameters, the official implementation's 33,852,972 plus 4,160 for one 1x1
+  convolution that the official code shares between two stages and kpgen does not (the
+  reason is note 4 of ``kpgen.model.ffb6d``).
 - ``FFB6DConfig.linemod()``: the same network for one LineMOD object (2 classes, 8 keypoints).
 - ``FFB6DConfig.tiny()``: small widths and one block per ResNet stage, for CPU tests and demos;
   it runs exactly the same code.
