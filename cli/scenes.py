@@ -10,13 +10,29 @@ from kpgen.errors import InputError
 
 
 def _read_config(path) -> dict:
+    """The scene settings of a TOML file: its ``[scenes]`` table, or its top level when it has
+    none; `InputError` naming the file when it cannot be read or holds anything else."""
     if path is None:
         return {}
     try:
         doc = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise InputError(f"cannot read scene config ({error})", path) from None
-    return doc.get("scenes", doc)
+    except FileNotFoundError:
+        raise InputError("no such scene config file", path) from None
+    except IsADirectoryError:
+        raise InputError("scene config is a folder, not a TOML file", path) from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        reason = error.strerror if isinstance(error, OSError) and error.strerror else error
+        raise InputError(f"cannot read scene config ({reason})", path) from None
+    if "scenes" not in doc:
+        return doc
+    others = sorted(set(doc) - {"scenes"})
+    if not isinstance(doc["scenes"], dict):
+        raise InputError(f"scenes must be a table ([scenes] followed by key = value lines), got "
+                         f"{type(doc['scenes']).__name__} {doc['scenes']!r}", path)
+    if others:
+        raise InputError(f"unknown key{'s' if len(others) > 1 else ''} {', '.join(others)} outside [scenes] "
+                         f"(the settings go in [scenes], or all at the top level)", path)
+    return doc["scenes"]
 
 
 @click.group("scenes")
@@ -60,32 +76,31 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
 @click.command("fill-depth")
 @click.argument("depth_in", type=click.Path(path_type=Path))
 @click.argument("depth_out", type=click.Path(path_type=Path))
-@click.option("--depth-scale", default=1.0, show_default=True, type=float,
+@click.option("--depth-scale", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
               help="Millimetres per PNG unit (BOP's depth_scale).")
 @click.option("--method", default="multiscale", show_default=True, type=click.Choice(["multiscale", "fast"]))
 @click.option("--blur", default="bilateral", show_default=True, type=click.Choice(["bilateral", "gaussian"]))
-@click.option("--max-depth", default=3.0, show_default=True, type=float, help="Metres; farther readings are kept as they are.")
+@click.option("--max-depth", default=3.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Metres; farther readings are kept as they are.")
 @click.option("--extrapolate", is_flag=True, help="Extend the top rows upwards, as IP-Basic can.")
 def fill_depth_command(depth_in, depth_out, depth_scale, method, blur, max_depth, extrapolate):
     """Fill the holes of a uint16 depth PNG with IP-Basic; writes a uint16 PNG of the same scale."""
-    import cv2
     import numpy as np
 
+    from kpgen.datasets.bop import read_image, write_image
     from kpgen.datasets.holefill import fill_depth
 
-    raw = cv2.imread(str(depth_in), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputError("cannot read image", depth_in)
+    raw = read_image(depth_in, what="depth image")
     if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise InputError(f"expected a single-channel uint16 depth PNG, got {raw.dtype} with shape {raw.shape}", depth_in)
+        channels = 1 if raw.ndim == 2 else raw.shape[2]
+        raise InputError(f"not a depth image: expected one channel of uint16 (a 16-bit grey PNG), got "
+                         f"{channels} channel{'s' if channels > 1 else ''} of {raw.dtype} ({raw.shape[1]}x"
+                         f"{raw.shape[0]})", depth_in)
     depth_m = raw.astype(np.float32) * depth_scale / 1000.0
     far = int(np.count_nonzero(depth_m > max_depth))
     filled = fill_depth(depth_m, method=method, max_depth=max_depth, extrapolate=extrapolate, blur=blur)
     out = np.clip(np.rint(filled * 1000.0 / depth_scale), 0, 65535).astype(np.uint16)
-    tmp = depth_out.with_name(depth_out.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), out):
-        raise InputError("cannot write image", depth_out)
-    tmp.replace(depth_out)
+    write_image(depth_out, out)
     holes_before, holes_after = int((raw == 0).sum()), int((out == 0).sum())
     click.echo(f"{depth_out}: {holes_before - holes_after} of {holes_before} holes filled ({method}, {blur})"
                + (f"; {far} readings beyond {max_depth} m kept unfilled as they were" if far else ""))

@@ -39,6 +39,7 @@ INTRINSICS = {
     "linemod": (572.4114, 573.57043, 325.2611, 242.04899, 640, 480),
 }
 PLACEMENTS = ("table", "floating")
+HOLEFILL_METHODS = ("multiscale", "fast")  # kpgen.datasets.holefill.fill_depth's
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 TABLE_SIZE_M = 2.4
 
@@ -82,28 +83,112 @@ class SceneSettings:
         return int(self.objects_per_scene[1])
 
 
+def _kind(name: str, default) -> str:
+    """What a setting holds, from its default: "bool", "int", "number", "text",
+    "int pair", "number pair" or "intrinsics"."""
+    if name == "intrinsics":
+        return "intrinsics"
+    if isinstance(default, tuple):
+        return "int pair" if all(isinstance(v, int) for v in default) else "number pair"
+    if isinstance(default, bool):
+        return "bool"
+    return {int: "int", float: "number", str: "text"}[type(default)]
+
+
+_EXPECTED = {
+    "bool": "true or false", "int": "an integer", "number": "a number", "text": "a string",
+    "int pair": "a list of two integers [low, high]", "number pair": "a list of two numbers [low, high]",
+    "intrinsics": f"one of {', '.join(repr(k) for k in INTRINSICS)} or a list [fx, fy, cx, cy, width, height]",
+}
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+
+
+def _converted(kind: str, value):
+    """``value`` as the setting of ``kind`` holds it, or None when it is of the wrong type."""
+    if kind == "bool":
+        return value if isinstance(value, bool) else None
+    if kind == "int":
+        return value if _is_int(value) else None
+    if kind == "number":
+        return float(value) if _is_number(value) else None
+    if kind == "text":
+        return value if isinstance(value, str) else None
+    if kind in ("int pair", "number pair"):
+        if not isinstance(value, list) or len(value) != 2:
+            return None
+        if kind == "int pair":
+            return tuple(value) if all(_is_int(v) for v in value) else None
+        return tuple(float(v) for v in value) if all(_is_number(v) for v in value) else None
+    if isinstance(value, str):  # intrinsics
+        return value if value in INTRINSICS else None
+    if (isinstance(value, list) and len(value) == 6 and all(_is_number(v) for v in value)
+            and all(_is_int(v) for v in value[4:])):
+        return tuple(float(v) for v in value[:4]) + tuple(value[4:])
+    return None
+
+
+def _shown(value) -> str:
+    kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+            dict: "a table"}.get(type(value), type(value).__name__)
+    text = repr(value)
+    return f"{text[:60] + '...' if len(text) > 60 else text} ({kind})"
+
+
 def settings_from_dict(values: dict, source="config") -> SceneSettings:
-    """`SceneSettings` from a config table; unknown keys and bad values name the source."""
-    known = {f.name for f in fields(SceneSettings)}
-    unknown = sorted(set(values) - known)
+    """`SceneSettings` from a config table (a TOML file's, say); `InputError` naming the
+    source and the key for an unknown key, a value of the wrong type (what was expected and
+    what was found) or out of range."""
+    if not isinstance(values, dict):
+        raise InputError(f"scene settings must be a table of key = value, got {_shown(values)}", source)
+    defaults = {f.name: f.default for f in fields(SceneSettings)}
+    unknown = sorted(set(values) - set(defaults))
     if unknown:
-        raise InputError(f"unknown scene settings {', '.join(unknown)}; known: {', '.join(sorted(known))}", source)
-    converted = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        raise InputError(f"unknown scene settings {', '.join(unknown)}; known: {', '.join(sorted(defaults))}", source)
+    converted = {}
+    for key, value in values.items():
+        kind = _kind(key, defaults[key])
+        converted[key] = _converted(kind, value)
+        if converted[key] is None:
+            raise InputError(f"scene setting {key} must be {_EXPECTED[kind]}, got {_shown(value)}", source)
     settings = SceneSettings(**converted)
     validate(settings, source)
     return settings
 
 
 def validate(settings: SceneSettings, source="config"):
+    """`InputError` naming ``source`` and the setting whose value is out of range."""
     if settings.placement not in PLACEMENTS:
         raise InputError(f"placement {settings.placement!r} is not one of {', '.join(PLACEMENTS)}", source)
     low, high = settings.objects_per_scene
     if not 1 <= low <= high <= 254:
         raise InputError("objects_per_scene must be 1 <= low <= high <= 254", source)
+    if not 0 <= settings.distractors[0] <= settings.distractors[1]:
+        raise InputError("distractors must be 0 <= low <= high", source)
     if not 0.0 <= settings.occlusion <= 1.0:
         raise InputError("occlusion must lie in [0, 1]", source)
     if not 0 < settings.camera_distance[0] <= settings.camera_distance[1]:
         raise InputError("camera_distance must be 0 < low <= high (m)", source)
+    if not -90 < settings.elevation_deg[0] <= settings.elevation_deg[1] < 90:
+        raise InputError("elevation_deg must be -90 < low <= high < 90 (degrees)", source)
+    for name in ("lights", "light_intensity", "ambient"):
+        if not 0 <= getattr(settings, name)[0] <= getattr(settings, name)[1]:
+            raise InputError(f"{name} must be 0 <= low <= high", source)
+    if settings.holefill not in HOLEFILL_METHODS:
+        raise InputError(f"holefill {settings.holefill!r} is not one of {', '.join(HOLEFILL_METHODS)}", source)
+    if not settings.max_depth_m > 0:
+        raise InputError("max_depth_m must be > 0 (m)", source)
+    if not isinstance(settings.intrinsics, str):
+        fx, fy, _, _, width, height = settings.intrinsics
+        if not (fx > 0 and fy > 0 and 0 < width <= 8192 and 0 < height <= 8192):
+            raise InputError("intrinsics [fx, fy, cx, cy, width, height] need fx, fy > 0 and a width and height "
+                             "of 1..8192 pixels", source)
     settings.camera()
     _sensor_model(settings.sensor, source)
 
