@@ -27,14 +27,25 @@ def model_info_command(preset, classes, keypoints):
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt exactly.")
 @click.option("--backbone-weights", type=click.Path(path_type=Path),
               help="A torchvision-format ResNet34 state dict (never downloaded).")
-def train_command(data, val, out_dir, config, resume, backbone_weights):
-    """Train FFB6D on shards; run under torchrun for several GPUs or machines."""
+@click.option("--skip-bad", is_flag=True,
+              help="Skip samples that cannot be read or used (damaged shards), and name them at the end "
+                   "(the skip_bad setting).")
+def train_command(data, val, out_dir, config, resume, backbone_weights, skip_bad):
+    """Train FFB6D on shards; run under torchrun for several GPUs or machines.
+
+    Ctrl-C or SIGTERM saves OUT/last.pt and stops; --resume continues from it."""
+    from dataclasses import replace
+
     from kpgen.keypoint_io import prepare_output_dir
-    from kpgen.model.train import read_train_config, train
+    from kpgen.model.train import read_train_config, skipped_note, train
 
     settings = read_train_config(config)
+    if skip_bad:
+        settings = replace(settings, skip_bad=True)
     prepare_output_dir(out_dir)
     figures = train(list(data), val, out_dir, settings, resume=resume, backbone_weights=backbone_weights)
+    if figures.get("skipped"):
+        click.echo(f"kpgen: warning: {skipped_note(figures['skipped'])}", err=True)
     click.echo(f"{out_dir}: step {figures['step']}, loss {figures.get('total', float('nan')):.4f}; "
                f"checkpoints last.pt and best.pt")
 

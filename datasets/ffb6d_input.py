@@ -68,6 +68,14 @@ Default fusions (``InputConfig``):
 
 KNN uses `kpgen.datasets.camera_knn.CameraKNN` (exact, one core): one per point stage and per
 fusion map, each reused by every query against it.
+
+Bad samples. A sample that cannot be read (a damaged or truncated shard: `UnreadableSample`) or
+used (`UnusableSample`: too few pixels with depth, objects outside the library, ...) is an
+`InputError` naming its shard and its place there ("DIR/shard-00000.h5 sample 2"). With
+``FFB6DDataset.on_error = "return"`` the dataset returns a `BadItem` instead, plain strings that
+cross a DataLoader worker's pipe unchanged (an exception raised in a worker comes back as its
+type called with the worker's whole traceback as message), and `collate` gathers those of a
+batch under "bad"; the trainer raises or skips them.
 """
 
 import time
@@ -78,9 +86,11 @@ import cv2
 import numpy as np
 import torch
 
+from kpgen.errors import InputError
 from kpgen.datasets.augment import AugmentConfig, augment_rgbd, background_files
 from kpgen.datasets.camera_knn import CameraKNN
 from kpgen.datasets.shards import Dataset as ShardDataset
+from kpgen.datasets.shards import UnreadableSample
 from kpgen.geometry import backproject_pixels, normals_at
 
 STAGES = ("read", "augment", "points", "knn", "fusion", "targets")
@@ -350,6 +360,51 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
     }
 
 
+class UnusableSample(InputError):
+    """A sample that reads but cannot make FFB6D inputs (too few pixels with depth, ...)."""
+
+
+@dataclass(frozen=True)
+class BadItem:
+    """Stands for a sample that cannot be read or used (see "Bad samples" in the module
+    docstring): its shard's path, its index in the shard, and the one-line message."""
+
+    shard: str
+    sample: int
+    problem: str
+
+
+def shard_of(dataset: ShardDataset, index: int) -> tuple:
+    """(shard path, index within that shard) of sample ``index`` of ``dataset``."""
+    counts = [s["samples"] for s in dataset.manifest["shards"]]
+    shard = int(np.searchsorted(np.cumsum(counts), index, side="right"))
+    return dataset.shards[shard].path, index - int(sum(counts[:shard]))
+
+
+def read_sample(dataset: ShardDataset, index: int, skip=()):
+    """Sample ``index`` of ``dataset`` (``skip``: image fields not read). `UnreadableSample`
+    naming the shard and the sample's place in it when the sample cannot be decoded or its
+    shard not even opened (a truncated file, say)."""
+    try:
+        return dataset.read(index, skip)
+    except UnreadableSample:
+        raise
+    except InputError as error:  # from opening the shard: every sample of it is lost
+        path, local = shard_of(dataset, index)
+        raise UnreadableSample(f"sample {local} is unreadable: {error.problem}", error.path or path) from None
+
+
+def describe_bad(bad: dict) -> str:
+    """"A/shard-00000.h5 sample 2; A/shard-00001.h5 samples 0, 1" for ``bad``, a dict or set
+    of (shard path, index in the shard)."""
+    by_shard = {}
+    for shard, sample in sorted(bad):
+        by_shard.setdefault(shard, []).append(sample)
+    parts = [f"{shard} sample{'s' if len(samples) > 1 else ''} {', '.join(map(str, samples))}"
+             for shard, samples in by_shard.items()]
+    return "; ".join(parts)
+
+
 class FFB6DDataset(torch.utils.data.Dataset):
     """FFB6D inputs of the samples of one or more dataset folders, concatenated in order.
 
@@ -358,6 +413,9 @@ class FFB6DDataset(torch.utils.data.Dataset):
     generators seeded by ``SeedSequence([seed, e, i])`` (one child for the point choice, one for
     augmentation, so the point choice does not depend on augmentation): the same seed, epoch and
     index give the same bytes, in any worker. HDF5 files open lazily, one handle per process.
+
+    on_error: what an item that cannot be read or used does: "raise" (the default) its
+    `UnreadableSample` or `UnusableSample`, "return" a `BadItem` (for DataLoader workers).
     """
 
     def __init__(self, folders, config: InputConfig | None = None, augment=None, seed: int = 0):
@@ -380,6 +438,7 @@ class FFB6DDataset(torch.utils.data.Dataset):
         self._starts = np.cumsum([0] + [len(d) for d in self._datasets])
         self._backgrounds = background_files(self.augment.background_folder) if self.augment else []
         self.timings = None  # set to a dict to accumulate seconds per stage (see STAGES)
+        self.on_error = "raise"
 
     def set_epoch(self, epoch: int):
         self.epoch = int(epoch)
@@ -412,16 +471,30 @@ class FFB6DDataset(torch.utils.data.Dataset):
         part, local = self.locate(index)
         if self._datasets is None:
             self._datasets = [ShardDataset(f) for f in self.folders]
+        shard, in_shard = shard_of(self._datasets[part], local)
+        name = f"{shard} sample {in_shard}"
         start = time.perf_counter()
-        sample = self._datasets[part].read(local, skip=("depth",))  # the raw sensor depth is not an input
-        if self.timings is not None:
-            self.timings["read"] = self.timings.get("read", 0.0) + time.perf_counter() - start
-        choice_rng, aug_rng = self.generators(index)
-        out = build_inputs(sample, self.tables[part], self.config, choice_rng, self.augment, aug_rng,
-                           self._backgrounds, name=f"sample {local} of {self.folders[part]}",
-                           timings=self.timings)
+        try:
+            # the raw sensor depth is not an input
+            sample = read_sample(self._datasets[part], local, skip=("depth",))
+            if self.timings is not None:
+                self.timings["read"] = self.timings.get("read", 0.0) + time.perf_counter() - start
+            choice_rng, aug_rng = self.generators(index)
+            out = build_inputs(sample, self.tables[part], self.config, choice_rng, self.augment, aug_rng,
+                               self._backgrounds, name=name, timings=self.timings)
+        except UnreadableSample as error:
+            return self._bad(shard, in_shard, error)
+        except ValueError as error:
+            if not str(error).startswith(name):  # not about the sample's content: a bug, let it show
+                raise
+            return self._bad(shard, in_shard, UnusableSample(str(error)))
         out["index"] = np.int64(index)
         return out
+
+    def _bad(self, shard, in_shard: int, error: InputError):
+        if self.on_error == "return":
+            return BadItem(str(shard), int(in_shard), str(error))
+        raise error
 
 
 PAD_FLOAT = ("pose", "keypoints_cam", "center_cam")
@@ -432,12 +505,17 @@ def collate(batch: list) -> dict:
 
     Lists of per-stage arrays stay lists (of (B, ...) tensors). The per-instance ground truth
     (obj_id, pose, keypoints_cam, center_cam) is padded to the batch's largest M with -1
-    (obj_id) and NaN (the others), as in the shards. In a DataLoader worker the tensors are made
+    (obj_id) and NaN (the others), as in the shards. `BadItem` entries are left out of the
+    stacks and listed under "bad". In a DataLoader worker the tensors are made
     in shared memory (`torch.utils.data.default_collate` does that), so that handing them to the
     main process copies nothing.
     """
     if not batch:
         raise ValueError("collate needs at least one sample")
+    bad = [b for b in batch if isinstance(b, BadItem)]
+    if bad:  # the good samples stacked, the bad ones under "bad" (see "Bad samples")
+        good = [b for b in batch if not isinstance(b, BadItem)]
+        return {**(collate(good) if good else {}), "bad": bad}
     out = {}
     m = max(len(b["obj_id"]) for b in batch)
     for key, first in batch[0].items():

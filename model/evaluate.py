@@ -9,22 +9,24 @@ counts as a failure (infinite error).
 Written to the output folder: ``table.json`` and ``table.txt`` (per object and overall:
 ADD-S AUC, ADD(S) AUC, ADD-0.1d, accuracy by visible fraction, keypoint error),
 ``accuracy_threshold.png``, ``poses.json`` (every frame's estimates and ground truth) and
-``results.csv`` (BOP format, mm).
+``results.csv`` (BOP format, mm), all at once when the evaluation is done (`staged_outputs`):
+a stopped (SIGINT, SIGTERM) or failed evaluation leaves the folder as it was.
+
+torch, the meshes and the input pipeline are imported where they are used, so that a bad CSV
+is refused before seconds of imports.
 """
 
+import csv
 import json
 import math
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from kpgen.errors import InputError
-from kpgen.mesh import load_model
+from kpgen.errors import InputError, Interrupted, signal_of
 from kpgen.datasets.shards import Dataset
 from kpgen.model import metrics
-from kpgen.model.estimate import estimate_poses
 
 MAX_MODEL_POINTS = 10000
 
@@ -37,6 +39,8 @@ def frame_ids(dataset: Dataset) -> list:
 def object_models(objects: list) -> dict:
     """id -> dict(points (P,3) m model vertices, at most `MAX_MODEL_POINTS`, diameter m,
     symmetric, name, keypoints (K,3), center (3,))."""
+    from kpgen.mesh import load_model
+
     models = {}
     for entry in objects:
         model = load_model(entry["mesh"], units=entry["units"], name=entry["name"])
@@ -80,15 +84,18 @@ def network_estimates(checkpoint, dataset: Dataset, models: dict, icp: bool = Fa
                       progress=None):
     """Yield (frame, sample, estimates as dicts, true keypoints (M,K+1,3), seconds) per sample
     of ``dataset``; ``models`` from `object_models`."""
-    from kpgen.datasets.ffb6d_input import FFB6DDataset, collate
+    import torch
+
+    from kpgen.datasets.ffb6d_input import FFB6DDataset, collate, read_sample
     from kpgen.model.checkpoint import load_checkpoint
+    from kpgen.model.estimate import estimate_poses
     from kpgen.model.inputs import FFB6DInputs, pipeline_config
     from kpgen.model.train import network_from_checkpoint
 
     ck = load_checkpoint(checkpoint)
     check_library(ck["objects"], dataset.objects, checkpoint)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    net, config = network_from_checkpoint(ck)
+    net, config = network_from_checkpoint(ck, checkpoint)
     net = net.to(device).eval()
     inputs = FFB6DDataset([dataset.folder], pipeline_config(config), augment=None, seed=0)
     table = keypoint_table(models)
@@ -106,7 +113,7 @@ def network_estimates(checkpoint, dataset: Dataset, models: dict, icp: bool = Fa
         truth = np.concatenate([item["keypoints_cam"], item["center_cam"][:, None]], axis=1)
         if progress:
             progress(1)
-        yield frame, dataset[index], [_as_dict(e) for e in estimates], truth, seconds
+        yield frame, read_sample(dataset, index), [_as_dict(e) for e in estimates], truth, seconds
 
 
 def min_instance_points(config) -> int:
@@ -139,39 +146,79 @@ def check_library(trained: list, data: list, checkpoint):
 def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, icp: bool = False, progress=None) -> dict:
     """Score a checkpoint on a dataset; writes the report into ``out_dir``; the summary."""
     dataset = Dataset(dataset_dir)
-    models = object_models(dataset.objects)
     frames, records = [], []
-    for frame, sample, estimates, truth, seconds in network_estimates(checkpoint, dataset, models, icp,
-                                                                      progress=progress):
-        records += score_frame(frame, sample, estimates, models, truth)
-        frames.append({"scene_id": frame[0], "im_id": frame[1], "time": seconds,
-                       "estimates": estimates, "gt": _gt(sample)})
+    try:
+        models = object_models(dataset.objects)
+        for frame, sample, estimates, truth, seconds in network_estimates(checkpoint, dataset, models, icp,
+                                                                          progress=progress):
+            records += score_frame(frame, sample, estimates, models, truth)
+            frames.append({"scene_id": frame[0], "im_id": frame[1], "time": seconds,
+                           "estimates": estimates, "gt": _gt(sample)})
+    except KeyboardInterrupt as stop:
+        raise _stopped(stop, len(frames), len(dataset), out_dir) from None
     return write_report(records, frames, models, out_dir)
+
+
+def _stopped(stop: KeyboardInterrupt, done: int, total: int, out_dir) -> Interrupted:
+    return Interrupted(f"evaluation stopped after {done} of {total} frames; nothing was written to {out_dir}",
+                       signal_of(stop))
 
 
 def evaluate_csv(csv_path, dataset_dir, out_dir) -> dict:
     """Score the poses of a BOP results CSV on a dataset; writes the report; the summary."""
-    try:
-        rows = metrics.read_bop_csv(csv_path)
-    except (OSError, ValueError) as error:
-        raise InputError(str(error)) from None
+    rows = read_poses_csv(csv_path)
     dataset = Dataset(dataset_dir)
-    models = object_models(dataset.objects)
+    check_csv_objects(rows, dataset.objects, csv_path)
+    from kpgen.datasets.ffb6d_input import read_sample
+
+    frames, records = [], []
     by_frame = {}
     for row in rows:
         by_frame.setdefault((row["scene_id"], row["im_id"]), []).append(row)
-    frames, records = [], []
-    for index, frame in enumerate(frame_ids(dataset)):
-        sample = dataset[index]
-        estimates = [dict(r, voted=None) for r in by_frame.pop(frame, []) if r["obj_id"] in models]
-        records += score_frame(frame, sample, estimates, models)
-        frames.append({"scene_id": frame[0], "im_id": frame[1], "time": max((r["time"] for r in estimates),
-                                                                              default=-1.0),
-                       "estimates": estimates, "gt": _gt(sample)})
+    try:
+        models = object_models(dataset.objects)
+        for index, frame in enumerate(frame_ids(dataset)):
+            sample = read_sample(dataset, index)
+            estimates = [{**{k: v for k, v in r.items() if k != "line"}, "voted": None}
+                         for r in by_frame.pop(frame, [])]
+            records += score_frame(frame, sample, estimates, models)
+            frames.append({"scene_id": frame[0], "im_id": frame[1],
+                           "time": max((r["time"] for r in estimates), default=-1.0),
+                           "estimates": estimates, "gt": _gt(sample)})
+    except KeyboardInterrupt as stop:
+        raise _stopped(stop, len(frames), len(dataset), out_dir) from None
     summary = write_report(records, frames, models, out_dir)
     if by_frame:
         summary["notes"] = [f"{len(by_frame)} frames of the CSV are not in the dataset (first: {min(by_frame)})"]
     return summary
+
+
+def read_poses_csv(path) -> list:
+    """The rows of a BOP results CSV (`metrics.read_bop_csv`), each with its "line" number
+    (as read_bop_csv counts them); `InputError` naming the file and the line otherwise."""
+    try:
+        rows = metrics.read_bop_csv(path)
+        with open(path, newline="") as handle:
+            lines = [n for n, fields in enumerate(csv.reader(handle), start=1)
+                     if n > 1 and fields and any(f.strip() for f in fields)]
+    except UnicodeDecodeError as error:
+        raise InputError(f"not a text file (a byte at offset {error.start} is not UTF-8); expected a BOP "
+                         f"results CSV", path) from None
+    except ValueError as error:  # the message names the file and the line
+        raise InputError(str(error)) from None
+    except OSError as error:
+        raise InputError(f"cannot read poses ({error.strerror or error})", path) from None
+    return [dict(row, line=line) for row, line in zip(rows, lines)]
+
+
+def check_csv_objects(rows: list, objects: list, path):
+    """`InputError` naming the first line of ``rows`` whose obj_id the dataset does not know."""
+    known = sorted(int(o["id"]) for o in objects)
+    unknown = [r for r in rows if r["obj_id"] not in known]
+    if unknown:
+        more = f" ({len(unknown) - 1} more rows name unknown objects)" if len(unknown) > 1 else ""
+        raise InputError(f"{path}:{unknown[0]['line']}: object id {unknown[0]['obj_id']} is not in the "
+                         f"dataset's object library (ids {', '.join(map(str, known))}){more}")
 
 
 def _gt(sample) -> list:
@@ -183,8 +230,8 @@ def write_report(records: list, frames: list, models: dict, out_dir) -> dict:
     """table.json, table.txt, accuracy_threshold.png, poses.json, results.csv; the summary."""
     if not records:
         raise InputError("the dataset holds no object instances to score")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from kpgen.model.checkpoint import staged_outputs
+
     table = metrics.per_object_table(records)
     adds = np.array([r["adds"] for r in records])
     add_s = np.array([r["adds"] if r["symmetric"] else r["add"] for r in records])
@@ -199,13 +246,14 @@ def write_report(records: list, frames: list, models: dict, out_dir) -> dict:
         "keypoint_error_m": float(np.mean(keypoint_errors)) if keypoint_errors else None,
         "frames": len(frames), "instances": len(records),
     }
-    (out_dir / "table.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
-    (out_dir / "table.txt").write_text(table_text(summary))
-    metrics.accuracy_threshold_plot({"ADD-S": adds, "ADD(S)": add_s}, out_dir / "accuracy_threshold.png")
-    (out_dir / "poses.json").write_text(json.dumps(frames, indent=1, default=_jsonable) + "\n")
-    metrics.write_bop_csv(out_dir / "results.csv", [
-        {"scene_id": f["scene_id"], "im_id": f["im_id"], "obj_id": e["obj_id"], "score": e["score"],
-         "R": e["R"], "t": e["t"], "time": f["time"]} for f in frames for e in f["estimates"]])
+    with staged_outputs(out_dir, "evaluation report") as stage:  # all five files or none
+        (stage / "table.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+        (stage / "table.txt").write_text(table_text(summary))
+        metrics.accuracy_threshold_plot({"ADD-S": adds, "ADD(S)": add_s}, stage / "accuracy_threshold.png")
+        (stage / "poses.json").write_text(json.dumps(frames, indent=1, default=_jsonable) + "\n")
+        metrics.write_bop_csv(stage / "results.csv", [
+            {"scene_id": f["scene_id"], "im_id": f["im_id"], "obj_id": e["obj_id"], "score": e["score"],
+             "R": e["R"], "t": e["t"], "time": f["time"]} for f in frames for e in f["estimates"]])
     return summary
 
 

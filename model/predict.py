@@ -1,7 +1,8 @@
-"""`kpgen predict`: poses of the library's objects in one RGB-D image, and an overlay picture."""
+"""`kpgen predict`: poses of the library's objects in one RGB-D image, and an overlay picture.
+
+poses.json and overlay.png appear together or not at all (`staged_outputs`)."""
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,11 +12,16 @@ from kpgen.errors import InputError
 from kpgen.geometry import intrinsics, project, to_homogeneous
 from kpgen.datasets.holefill import fill_depth
 from kpgen.datasets.shards import Sample, depth_to_mm
+from kpgen.model.checkpoint import staged_outputs
 from kpgen.model.estimate import estimate_poses
 
 
 def read_rgbd(rgb_path, depth_path, depth_scale: float):
-    """(rgb (H,W,3) uint8, depth (H,W) float32 m) with clear errors for wrong files."""
+    """(rgb (H,W,3) uint8, depth (H,W) float32 m) with clear errors for wrong files.
+    ``depth_scale``: millimetres per unit of the depth image."""
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"--depth-scale must be a positive number of millimetres per depth unit, "
+                         f"got {depth_scale}")
     rgb = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
     if rgb is None:
         raise InputError("cannot read colour image", rgb_path)
@@ -23,8 +29,12 @@ def read_rgbd(rgb_path, depth_path, depth_scale: float):
     if raw is None:
         raise InputError("cannot read depth image", depth_path)
     if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise InputError(f"expected a single-channel uint16 depth PNG, got {raw.dtype} with shape {raw.shape}",
-                         depth_path)
+        channels = "one channel" if raw.ndim == 2 else f"{raw.shape[2]} channels"
+        to_uint16 = " (save depth as uint16 millimetres, or in other units with --depth-scale)"
+        hint = {np.dtype(np.uint8): " (8 bits cannot hold depth: save it as 16-bit)",
+                np.dtype(np.float32): to_uint16, np.dtype(np.float64): to_uint16}
+        raise InputError(f"expected a single-channel uint16 depth image (PNG or TIFF), got {raw.dtype} with "
+                         f"{channels}{hint.get(raw.dtype, '') if raw.ndim == 2 else ''}", depth_path)
     if raw.shape != rgb.shape[:2]:
         raise InputError(f"depth is {raw.shape[1]}x{raw.shape[0]} but the colour image is "
                          f"{rgb.shape[1]}x{rgb.shape[0]}", depth_path)
@@ -38,10 +48,16 @@ def read_rgbd(rgb_path, depth_path, depth_scale: float):
 
 
 def parse_K(text: str) -> np.ndarray:
+    """--K "fx,fy,cx,cy" (pixels) -> K (3,3) float64; `InputError` unless four finite numbers
+    with positive focal lengths."""
+    values = text.split(",")
     try:
-        fx, fy, cx, cy = (float(v) for v in text.split(","))
+        fx, fy, cx, cy = (float(v) for v in values)
     except ValueError:
-        raise InputError(f"--K must be fx,fy,cx,cy (four numbers), got {text!r}") from None
+        got = f"{len(values)} values" if len(values) != 4 else "a value that is not a number"
+        raise InputError(f"--K must be fx,fy,cx,cy (four numbers), got {got}: {text!r}") from None
+    if not np.isfinite([fx, fy, cx, cy]).all() or fx <= 0 or fy <= 0:
+        raise InputError(f"--K needs finite numbers and positive focal lengths fx, fy, got {text!r}")
     return intrinsics(fx, fy, cx, cy)
 
 
@@ -56,7 +72,11 @@ def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scal
 
     ck = load_checkpoint(checkpoint)
     rgb, depth = read_rgbd(rgb_path, depth_path, depth_scale)
-    net, config = network_from_checkpoint(ck)
+    try:
+        models = object_models(ck["objects"])
+    except InputError as error:
+        raise InputError(f"cannot load the object library it was trained for: {error}", checkpoint) from None
+    net, config = network_from_checkpoint(ck, checkpoint)
     net.eval()
     filled = fill_depth(depth)
     empty = np.zeros(0)
@@ -70,16 +90,15 @@ def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scal
         raise InputError(str(error), depth_path) from None
     with torch.no_grad():
         out = net(FFB6DInputs.from_batch(collate([item])))
-    models = object_models(ck["objects"])
     estimates = estimate_poses(item["points"][:, :3], out["seg"][0], out["center_offset"][0],
                                out["keypoint_offset"][0], keypoint_table(models), min_points=min_instance_points(config))
     poses = [{"obj_id": e.obj_id, "name": models[e.obj_id]["name"], "R": e.R.tolist(), "t": e.t.tolist(),
               "score": e.score} for e in estimates]
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "poses.json").write_text(json.dumps(poses, indent=1) + "\n")
     picture = overlay(rgb, K, estimates, models, renderer)
-    cv2.imwrite(str(out_dir / "overlay.png"), picture[..., ::-1])
+    with staged_outputs(out_dir, "predictions") as stage:
+        (stage / "poses.json").write_text(json.dumps(poses, indent=1) + "\n")
+        if not cv2.imwrite(str(stage / "overlay.png"), picture[..., ::-1]):
+            raise OSError(f"cannot write {stage / 'overlay.png'}")
     return poses
 
 

@@ -5,6 +5,13 @@ Adam with a triangular cyclic learning rate, mixed precision on CUDA, data paral
 checkpoint chosen on the validation data, metrics in ``metrics.jsonl`` (and TensorBoard when
 installed). The data order of epoch ``e`` is a pure function of (seed, e), and every random
 state is checkpointed, so a resumed run continues bit for bit on the CPU.
+
+Ctrl-C (SIGINT) and SIGTERM (what Slurm and Kubernetes send before they preempt a job) save
+``last.pt`` as of the last finished step, then stop with `Interrupted`: a step (forward,
+backward, update) runs with the signals held back, so a checkpoint never holds part of one and
+a resumed run still continues bit for bit. ``skip_bad`` skips samples that cannot be read or
+used (damaged shards, frames with too little depth) and names them at the end; without it the
+first such sample stops the run with an error naming it.
 """
 
 import json
@@ -19,10 +26,10 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from kpgen.errors import InputError, KpgenError
-from kpgen.datasets.ffb6d_input import FFB6DDataset, collate
+from kpgen.errors import InputError, Interrupted, KpgenError, signal_of
+from kpgen.datasets.ffb6d_input import FFB6DDataset, collate, describe_bad
 from kpgen.datasets.shards import read_manifest
-from kpgen.model.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from kpgen.model.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state, signals_held
 from kpgen.model.config import FFB6DConfig
 from kpgen.model.inputs import FFB6DInputs, pipeline_config
 from kpgen.model.losses import LossWeights, ffb6d_loss
@@ -51,6 +58,7 @@ class TrainConfig:
     augment: bool = True
     seed: int = 0
     amp: bool = True  # mixed precision, CUDA only
+    skip_bad: bool = False  # skip unreadable or unusable samples (and name them at the end)
 
     def loss_weights(self) -> LossWeights:
         return LossWeights(self.weight_segmentation, self.weight_keypoints, self.weight_center)
@@ -157,8 +165,11 @@ def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool 
           backbone_weights=None, progress: bool = True) -> dict:
     """Train on the datasets ``data`` (folders), validate on ``val``; checkpoints in ``out_dir``.
 
-    Returns the last step's figures and, under "model", this process's (unwrapped) network.
+    Returns the last step's figures, under "model" this process's (unwrapped) network and
+    under "skipped" the bad samples skipped (``config.skip_bad``): (shard path, index in the
+    shard) -> the problem.
     With ``resume`` the run continues from ``out_dir/last.pt`` exactly where it stopped.
+    SIGINT or SIGTERM (a KeyboardInterrupt) saves ``last.pt`` and raises `Interrupted`.
     """
     from kpgen.model.ffb6d import FFB6D
     from kpgen.model.resnet import load_backbone
@@ -198,16 +209,28 @@ def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool 
     train_set = FFB6DDataset(list(data), pipeline_config(net_config),
                              augment=_augment() if config.augment else None, seed=config.seed)
     val_set = FFB6DDataset([val], pipeline_config(net_config), augment=None, seed=config.seed)
+    train_set.on_error = val_set.on_error = "return"  # bad samples come back as BadItem, see _good
+    skipped = {}
     log = MetricLog(out_dir, ctx.main)
     weights = config.loss_weights()
     steps_per_epoch = math.ceil(len(epoch_order(len(train_set), 0, 0, ctx)) / config.batch_size)
     total_steps = config.max_steps or config.epochs * steps_per_epoch
 
-    def checkpoint(name):
-        if ctx.main:
+    def checkpoint(name, rng=None):
+        if not ctx.main:
+            return
+        try:
             save_checkpoint(out_dir / name, model=_unwrap(model).state_dict(), optimizer=optimizer.state_dict(),
-                            scheduler=scheduler.state_dict(), scaler=scaler.state_dict(), rng=rng_state(),
-                            network=asdict(net_config), train=asdict(config), objects=objects, **state)
+                            scheduler=scheduler.state_dict(), scaler=scaler.state_dict(),
+                            rng=rng or rng_state(), network=asdict(net_config), train=asdict(config),
+                            objects=objects, **state)
+        except InputError as error:
+            if name == "last.pt":
+                raise
+            raise InputError(f"{error.problem}; {out_dir / 'last.pt'} holds step {_saved_step(out_dir)}",
+                             error.path) from None
+
+    boundary_rng = rng_state()  # every random state as of the last finished step
 
     from tqdm import tqdm
 
@@ -223,49 +246,108 @@ def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool 
             loader = _loader(train_set, order[done_in_epoch * config.batch_size:], config, ctx.device)
             model.train()
             for batch in loader:
-                try:
-                    figures = train_step(model, batch, optimizer, scheduler, scaler, weights, ctx, amp)
-                except NonFiniteLoss:
-                    raise NonFiniteLoss(f"the training loss is not finite at step {state['step'] + 1} (lower "
-                                        f"lr_max?); stopped, {out_dir / 'last.pt'} holds the last good state "
-                                        f"(step {_saved_step(out_dir)})") from None
-                state["step"] += 1
+                batch = _good(batch, config.skip_bad, skipped)
+                # A step changes the network from its forward pass on (batch-norm statistics):
+                # it runs whole, with its step count, or not at all.
+                with signals_held():
+                    try:
+                        figures = backward_step(model, batch, optimizer, scaler, weights, ctx, amp) if batch else {}
+                    except NonFiniteLoss:
+                        raise NonFiniteLoss(f"the training loss is not finite at step {state['step'] + 1} (lower "
+                                            f"lr_max?); stopped, {out_dir / 'last.pt'} holds the last good state "
+                                            f"(step {_saved_step(out_dir)})") from None
+                    if batch:
+                        apply_step(optimizer, scheduler, scaler)
+                    else:  # every sample of the batch was skipped: the step passes without an update
+                        _step_scheduler_only(scheduler)
+                    state["step"] += 1
+                    boundary_rng = rng_state()
+                    if figures:  # logged with its step, so metrics.jsonl matches what last.pt holds
+                        log.write({"step": state["step"], "split": "train", "lr": scheduler.get_last_lr()[0],
+                                   **figures})
                 bar.update(1)
-                bar.set_postfix(loss=f"{figures['total']:.4f}")
-                log.write({"step": state["step"], "split": "train", "lr": scheduler.get_last_lr()[0], **figures})
+                if figures:
+                    bar.set_postfix(loss=f"{figures['total']:.4f}")
                 if state["step"] % config.validate_every == 0 or state["step"] == total_steps:
-                    val_loss = validate(model, val_set, config, weights, ctx, amp)
+                    val_loss = validate(model, val_set, config, weights, ctx, amp, skipped)
                     log.write({"step": state["step"], "split": "val", **val_loss})
                     if val_loss["total"] < state["best_val"]:
-                        state["best_val"] = val_loss["total"]
-                        checkpoint("best.pt")
+                        with signals_held():  # best_val and best.pt change together
+                            state["best_val"] = val_loss["total"]
+                            checkpoint("best.pt")
                 if state["step"] % config.checkpoint_every == 0 or state["step"] == total_steps:
                     checkpoint("last.pt")
                 if state["step"] >= total_steps:
                     break
             else:
                 state["epoch"] += 1
-    except KeyboardInterrupt:
-        checkpoint("last.pt")
-        raise KpgenError(f"interrupted at step {state['step']}; saved {out_dir / 'last.pt'}; "
-                         f"--resume continues") from None
+    except KeyboardInterrupt as stop:
+        with signals_held(deliver=False):  # a second Ctrl-C must not cut the save short
+            checkpoint("last.pt", rng=boundary_rng)
+        raise Interrupted(f"training stopped at step {state['step']}; saved {out_dir / 'last.pt'}; "
+                          f"kpgen train --resume continues", signal_of(stop)) from None
     finally:
         bar.close()
         log.close()
         if ctx.world > 1 and dist.is_initialized():
             dist.destroy_process_group()
-    return {"step": state["step"], **figures, "model": _unwrap(model)}
+    return {"step": state["step"], **figures, "model": _unwrap(model), "skipped": skipped}
 
 
-def network_from_checkpoint(ck: dict):
-    """(FFB6D with the checkpoint's weights, its FFB6DConfig)."""
+def _good(batch: dict, skip_bad: bool, skipped: dict) -> dict:
+    """``batch`` without its bad samples (`kpgen.datasets.ffb6d_input.BadItem`, under "bad"),
+    each recorded in ``skipped``; the first one raised as an error without ``skip_bad``. An
+    empty dict when none of the batch is left."""
+    bad = batch.pop("bad", [])
+    for item in bad:
+        if not skip_bad:
+            raise InputError(f"{item.problem}; train --skip-bad skips such samples")
+        skipped.setdefault((item.shard, item.sample), item.problem)
+    return batch if "labels" in batch else {}
+
+
+def skipped_note(skipped: dict) -> str:
+    """"skipped N unreadable or unusable samples: SHARD sample i; ..." for ``skipped``."""
+    n = len(skipped)
+    return f"skipped {n} unreadable or unusable sample{'s' if n != 1 else ''}: {describe_bad(skipped)}"
+
+
+def _step_scheduler_only(scheduler):
+    import warnings
+
+    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": meant so here
+        warnings.simplefilter("ignore")
+        scheduler.step()
+
+
+def network_from_checkpoint(ck: dict, path=None):
+    """(FFB6D with the checkpoint's weights, its FFB6DConfig); `InputError` naming ``path``
+    when the weights, the network configuration and the object library do not fit together."""
     from kpgen.model.ffb6d import FFB6D
 
     names = {f.name for f in fields(FFB6DConfig) if f.init}
-    config = FFB6DConfig(**{k: tuple(v) if isinstance(v, list) else v
-                            for k, v in ck["network"].items() if k in names})
-    net = FFB6D(config)
-    net.load_state_dict(ck["model"])
+    try:
+        config = FFB6DConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                for k, v in ck["network"].items() if k in names})
+    except (KeyError, TypeError, ValueError) as error:
+        raise InputError(f"checkpoint holds an unusable network configuration ({type(error).__name__}: "
+                         f"{str(error)[:200]})", path) from None
+    objects = ck.get("objects") or []
+    counts = sorted({len(o["keypoints"]) for o in objects})
+    if not objects or counts != [config.n_keypoints] or max(int(o["id"]) for o in objects) >= config.n_classes:
+        raise InputError(f"checkpoint's object library ({len(objects)} objects, ids "
+                         f"{sorted(int(o['id']) for o in objects)}, keypoints {counts}) does not fit its network "
+                         f"({config.n_classes} classes, {config.n_keypoints} keypoints)", path)
+    try:
+        net = FFB6D(config)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"checkpoint holds an unusable network configuration ({type(error).__name__}: "
+                         f"{str(error)[:200]})", path) from None
+    try:
+        net.load_state_dict(ck["model"])
+    except RuntimeError as error:
+        first = " ".join(line.strip() for line in str(error).splitlines())[:240]
+        raise InputError(f"checkpoint's weights do not fit its network configuration ({first})", path) from None
     return net, config
 
 
@@ -312,24 +394,40 @@ def _forward(model, batch, device, amp):
 
 
 def train_step(model, batch, optimizer, scheduler, scaler, weights, ctx, amp) -> dict:
+    """One whole training step: `backward_step` then `apply_step`; the losses as floats."""
+    figures = backward_step(model, batch, optimizer, scaler, weights, ctx, amp)
+    apply_step(optimizer, scheduler, scaler)
+    return figures
+
+
+def backward_step(model, batch, optimizer, scaler, weights, ctx, amp) -> dict:
+    """Forward and backward: the gradients, nothing else changed; the losses as floats."""
     batch, outputs = _forward(model, batch, ctx.device, amp)
     losses = ffb6d_loss(outputs, batch["labels"], batch["keypoint_offset"], batch["center_offset"], weights)
     if not torch.isfinite(losses["total"]):
         raise NonFiniteLoss("the training loss is not finite")
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(losses["total"]).backward()
-    scaler.step(optimizer)
-    scaler.update()
-    scheduler.step()
     return {k: float(v.detach()) for k, v in losses.items()}
 
 
+def apply_step(optimizer, scheduler, scaler):
+    """The update of the weights, the grad scaler and the learning rate."""
+    scaler.step(optimizer)
+    scaler.update()
+    scheduler.step()
+
+
 @torch.no_grad()
-def validate(model, dataset, config: TrainConfig, weights, ctx, amp) -> dict:
-    """Mean losses over the validation set (all ranks see all of it)."""
+def validate(model, dataset, config: TrainConfig, weights, ctx, amp, skipped=None) -> dict:
+    """Mean losses over the validation set (all ranks see all of it). Bad samples are skipped
+    into ``skipped`` with ``config.skip_bad``, else the first is raised as an error."""
     model.eval()
     totals, count = {}, 0
     for batch in _loader(dataset, list(range(len(dataset))), config, ctx.device):
+        batch = _good(batch, config.skip_bad, {} if skipped is None else skipped)
+        if not batch:
+            continue
         batch, outputs = _forward(model, batch, ctx.device, amp)
         losses = ffb6d_loss(outputs, batch["labels"], batch["keypoint_offset"], batch["center_offset"], weights)
         n = batch["labels"].shape[0]
@@ -337,7 +435,9 @@ def validate(model, dataset, config: TrainConfig, weights, ctx, amp) -> dict:
             totals[k] = totals.get(k, 0.0) + float(v) * n
         count += n
     model.train()
-    return {k: v / max(count, 1) for k, v in totals.items()}
+    if not count:
+        raise InputError("no sample of the validation data could be read and used", dataset.folders[0])
+    return {k: v / count for k, v in totals.items()}
 
 
 class MetricLog:
@@ -358,8 +458,11 @@ class MetricLog:
     def write(self, record: dict):
         if not self.enabled:
             return
-        self._file.write(json.dumps({"time": round(time.time(), 3), **record}) + "\n")
-        self._file.flush()
+        try:
+            self._file.write(json.dumps({"time": round(time.time(), 3), **record}) + "\n")
+            self._file.flush()
+        except OSError as error:
+            raise InputError(f"cannot write the metrics ({error.strerror or error})", self._file.name) from None
         if self._board is not None:
             for key, value in record.items():
                 if key not in ("step", "split") and isinstance(value, float):
@@ -367,6 +470,9 @@ class MetricLog:
 
     def close(self):
         if self._file:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError:
+                pass  # what could not be flushed was reported by write
         if self._board is not None:
             self._board.close()
