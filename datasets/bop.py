@@ -39,18 +39,15 @@ import cv2
 import numpy as np
 
 from kpgen.errors import InputError
-from kpgen.mesh import hash_mesh_files, load_model
 from kpgen.datasets.holefill import fill_depth
-from kpgen.datasets.library import LibraryObject, library_entries
-from kpgen.render.renderer import shared_renderer
 from kpgen.render.silhouette import mask_extent, silhouette
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, MANIFEST, Dataset, Sample, depth_to_mm, mm_to_depth, read_manifest,
     ShardWriter, shard_name, write_manifest, os_reason,
 )
 
-__all__ = ["from_bop", "scan_split", "read_frame", "export_bop", "bop_bbox", "shard_box", "write_model_ply",
-           "read_image", "encode_image", "write_image", "VISIB_TOLERANCE_MM"]
+__all__ = ["from_bop", "scan_split", "read_frame", "frame_sample", "export_bop", "bop_bbox", "shard_box",
+           "write_model_ply", "read_image", "encode_image", "write_image", "VISIB_TOLERANCE_MM"]
 
 RGB_FOLDERS = ("rgb", "gray")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -76,6 +73,7 @@ class _Frame:
     gt: list  # [(gt index, obj_id, R (3,3) float64, t (3,) float64 mm)]
     gt_info: list | None
     mask_visib: Path | None  # the scene's mask_visib folder, when it has one
+    size: tuple | None = None  # (height, width), from the colour image's header
 
 
 @dataclass
@@ -83,8 +81,8 @@ class SplitScan:
     """What `scan_split` found: the frames to convert (scene, then image order), the scene
     ids, the mask source per scene ("mask_visib" or "rendered"), the frames skipped
     ("SCENE/IMAGE"), the object ids with a model file (``present``: id -> PLY path) and
-    without (``missing``), models_info.json (id -> entry) and one note per skipped frame
-    and per missing model."""
+    without (``missing``), which of those present are symmetric (models_info.json's
+    symmetries) and one note per skipped frame and per missing model."""
 
     scene_ids: list
     frames: list
@@ -92,16 +90,17 @@ class SplitScan:
     skipped: list
     present: dict
     missing: list
-    info: dict
+    symmetric: dict
     notes: list
 
 
 def scan_split(bop_dir, split: str, scenes=None) -> SplitScan:
     """Read and check everything of a BOP split that `from_bop` needs before it converts a
     frame: the scene folders, their JSON tables, models_info.json, which frames have colour
-    and depth images, which objects have models, and that every mask of a kept instance is
-    there. Reads no image. `InputError` naming the file or folder on anything missing or
-    malformed, so that a conversion fails before it writes anything."""
+    and depth images (and the colour images' headers), which objects have models, and that
+    every mask of a kept instance is there. Decodes no image. `InputError` naming the file or
+    folder on anything missing or malformed, so that a conversion fails before it writes
+    anything."""
     bop_dir = Path(bop_dir).absolute()
     if not bop_dir.is_dir():
         raise InputError("no such BOP dataset folder", bop_dir)
@@ -151,7 +150,10 @@ def scan_split(bop_dir, split: str, scenes=None) -> SplitScan:
             if obj_id in present and not path.is_file():
                 raise InputError(f"mask of image {frame.image} instance {index} is missing (the scene has a "
                                  f"mask_visib folder, so every instance needs its mask)", path)
-    return SplitScan(scene_ids, frames, masks, skipped, dict(sorted(present.items())), missing, info, notes)
+    for frame in frames:
+        frame.size = _image_size(frame.rgb)
+    symmetric = {i: _is_symmetric(info.get(i, {})) for i in sorted(present)}
+    return SplitScan(scene_ids, frames, masks, skipped, dict(sorted(present.items())), missing, symmetric, notes)
 
 
 def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n_keypoints: int = 8,
@@ -204,10 +206,15 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
     if shard_size < 1:
         raise InputError(f"shard_size must be at least 1, got {shard_size}")
     scan = scan_split(bop_dir, split, scenes)
+    # Imported once the input is known to be sound (they take a second): meshes, SIFT-FPS, renderer.
+    from kpgen.datasets.library import LibraryObject, library_entries
+    from kpgen.mesh import load_model
+    from kpgen.render.renderer import shared_renderer
+
     frames, notes = scan.frames, list(scan.notes)
-    library = [LibraryObject(i, f"obj_{i:06d}", mesh, units="mm", symmetric=_is_symmetric(scan.info.get(i, {})))
+    library = [LibraryObject(i, f"obj_{i:06d}", mesh, units="mm", symmetric=scan.symmetric[i])
                for i, mesh in scan.present.items()]
-    plan = _shard_plan(frames, shard_size, scan.present)  # reads every colour image's header
+    plan = _shard_plan(frames, shard_size, scan.present)
 
     base = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "seed": None,
@@ -229,7 +236,7 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
             writer = ShardWriter(out_dir / shard_name(len(shards)), len(chunk), height, width, max_instances)
             try:
                 for position, frame in enumerate(chunk):
-                    sample, lost = _frame_sample(frame, models, renderer, visib_tolerance_mm)
+                    sample, lost = frame_sample(frame, models, renderer, visib_tolerance_mm)
                     if sample.rgb.shape[:2] != (height, width):
                         raise InputError(f"image is {sample.rgb.shape[1]}x{sample.rgb.shape[0]}, its header "
                                          f"said {width}x{height}", frame.rgb)
@@ -244,7 +251,7 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
             shards.append(writer.close())
             write_manifest(out_dir, dict(base, shards=shards))
     except BaseException:
-        if old is None and not shards:  # nothing of it complete: leave the folder as it was found
+        if old is None and not any(out_dir.glob("shard-*.h5")):  # no shard complete: leave the folder as found
             (out_dir / MANIFEST).unlink(missing_ok=True)
         raise
     if done:
@@ -620,7 +627,7 @@ def _shard_plan(frames: list, shard_size: int, models) -> list:
     disk frame by frame. ``models``: the object ids with a model."""
     plan, chunk, size = [], [], None
     for frame in frames:
-        frame_size = _image_size(frame.rgb)
+        frame_size = frame.size
         if chunk and (len(chunk) == shard_size or frame_size != size):
             plan.append((chunk, size))
             chunk = []
@@ -631,8 +638,10 @@ def _shard_plan(frames: list, shard_size: int, models) -> list:
     return [(c, max(sum(g[1] in models for g in f.gt) for f in c), s) for c, s in plan]
 
 
-def _frame_sample(frame: _Frame, models: dict, renderer, tolerance_mm: float):
-    """(Sample, number of instances dropped for want of a model) of one frame."""
+def frame_sample(frame: _Frame, models: dict, renderer, tolerance_mm: float = VISIB_TOLERANCE_MM):
+    """(Sample, number of instances dropped for want of a model) of one frame of `scan_split`;
+    ``models``: object id -> `ObjectModel` (mm meshes loaded with units="mm"). `InputError`
+    naming the image or mask that cannot be decoded or does not fit."""
     rgb, depth = read_frame(frame)
     height, width = depth.shape
     K = frame.camera["K"]
@@ -735,6 +744,9 @@ def export_bop(dataset_dir, bop_dir, split: str = "test", renderer=None, keypoin
     Meshes load from the manifest objects' "mesh" paths and "units". Returns a summary:
     bop_dir, split, scenes, images, instances, objects, notes.
     """
+    from kpgen.mesh import load_model  # imported when used: meshes, renderer
+    from kpgen.render.renderer import shared_renderer
+
     dataset = Dataset(dataset_dir)
     bop_dir = Path(bop_dir).absolute()
     if bop_dir.exists() and (not bop_dir.is_dir() or any(bop_dir.iterdir())):
@@ -874,6 +886,7 @@ def _write_json(path: Path, content):
 def _write_keypoints(folder: Path, name: str, ply: Path, model, entry: dict, dataset_dir):
     """The library's keypoints next to the exported model, recognised by `existing_keypoints`."""
     from kpgen.keypoint_io import FORMAT as KP_FORMAT, FORMAT_VERSION as KP_VERSION, points_text
+    from kpgen.mesh import hash_mesh_files
 
     keypoints = np.asarray(entry["keypoints"], dtype=np.float64)
     record = {

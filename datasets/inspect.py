@@ -7,7 +7,6 @@ import numpy as np
 
 from kpgen.errors import InputError
 from kpgen.geometry import project, to_homogeneous
-from kpgen.mesh import load_model
 from kpgen.datasets.shards import Dataset, ShardReader, mm_to_depth, read_manifest, sha256_file
 
 BOX_EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
@@ -74,6 +73,8 @@ def verify(folder, spot_checks: int = 3, renderer=None) -> list:
 
 
 def _spot_check(folder, manifest, count, renderer) -> list:
+    from kpgen.mesh import load_model  # imported when used: trimesh takes a while
+
     dataset = Dataset(folder)
     models = {}
     for o in dataset.objects:
