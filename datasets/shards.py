@@ -317,9 +317,6 @@ class UnreadableSample(InputError):
 # What h5py raises for damaged files, chunks and headers (a truncated file, a flipped byte).
 H5_ERRORS = (OSError, KeyError, ValueError, RuntimeError, TypeError, IndexError, AttributeError)
 
-_verified = set()  # (path, size, mtime, inode, sha256) of shards whose checksum matched in this process
-
-
 def _damage(error: BaseException) -> str:
     return f"{type(error).__name__}: {' '.join(str(error).split())[:160]}"
 
@@ -328,10 +325,11 @@ class ShardReader:
     """Reads samples of one shard; opens the HDF5 file lazily (one handle per process).
 
     ``sha256`` and ``samples``, a manifest entry's, are checked when the file is first opened
-    in a process (`Dataset` passes them): a shard whose bytes differ from those listed is
-    refused before the HDF5 library parses it, as damaged metadata can make that library
-    loop forever. Every failure is an `InputError` naming the shard (an `UnreadableSample`
-    also naming the sample where one is read).
+    (`Dataset` passes them; a process forked after that trusts the check): a shard whose bytes
+    differ from those listed is refused before the HDF5 library parses it, as damaged
+    metadata can make that library loop forever. The check reads the whole file once. Every
+    failure is an `InputError` naming the shard (an `UnreadableSample` also naming the sample
+    where one is read).
     """
 
     def __init__(self, path, sha256: str | None = None, samples: int | None = None):
@@ -340,28 +338,24 @@ class ShardReader:
         self.samples = samples
         self._file = None
         self._pid = None
+        self._verified = sha256 is None
 
     def _verify(self):
         try:
-            stat = self.path.stat()
-        except OSError as error:
-            raise InputError(f"cannot open shard ({os_reason(error)})", self.path) from None
-        key = (str(self.path.absolute()), stat.st_size, stat.st_mtime_ns, stat.st_ino, self.sha256)
-        if key in _verified:
-            return
-        try:
             digest = sha256_file(self.path)
+        except FileNotFoundError:
+            raise InputError("shard file is missing", self.path) from None
         except OSError as error:
             raise InputError(f"cannot read shard ({os_reason(error)})", self.path) from None
         if digest != self.sha256:
             raise InputError("checksum differs from the one in the manifest: the shard is damaged or was "
                              "changed (kpgen shards verify lists every such shard)", self.path)
-        _verified.add(key)
+        self._verified = True
 
     def _handle(self) -> h5py.File:
         if self._file is None or self._pid != os.getpid():
             self._file = None
-            if self.sha256 is not None:
+            if not self._verified:
                 self._verify()
             try:
                 f = h5py.File(self.path, "r")
