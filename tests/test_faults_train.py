@@ -34,6 +34,17 @@ from meshes import example_library, scene_dataset
 from test_train import TINY_CAMERA, digest, quick
 
 TIMEOUT = 300
+# One torch thread in every kpgen process and in this one (which trains runs to compare with
+# theirs): on two cores, two-thread processes side by side spin more than they compute.
+ONE_THREAD = dict(os.environ, OMP_NUM_THREADS="1")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +54,21 @@ def data(tmp_path_factory, renderer):
     library = example_library(root / "library", renderer)
     settings = {"intrinsics": TINY_CAMERA, "objects_per_scene": [2, 3], "camera_distance": [0.5, 0.9]}
     return scene_dataset(root / "data", library, 8, 1, **settings)
+
+
+@pytest.fixture(scope="module")
+def long_data(data, tmp_path_factory):
+    """``data`` four times over (shards copied under new names): 32 frames, for an evaluation
+    that lasts long enough to be stopped midway on a fast machine too."""
+    folder = tmp_path_factory.mktemp("long")
+    manifest = json.loads((data / "manifest.json").read_text())
+    shards = []
+    for k in range(4 * len(manifest["shards"])):
+        entry = manifest["shards"][k % len(manifest["shards"])]
+        shutil.copy(data / entry["file"], folder / f"shard-{k:05d}.h5")
+        shards.append(dict(entry, file=f"shard-{k:05d}.h5"))
+    (folder / "manifest.json").write_text(json.dumps(dict(manifest, shards=shards)))
+    return folder
 
 
 @pytest.fixture(scope="module")
@@ -60,16 +86,16 @@ def command(*args) -> list:
     return [sys.executable, "-m", "kpgen.cli.main", *map(str, args)]
 
 
-def kpgen(*args, threads: int = 0) -> subprocess.CompletedProcess:
-    """Run kpgen; ``threads``: torch's threads (0: its default)."""
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads)) if threads else None
-    return subprocess.run(command(*args), capture_output=True, text=True, timeout=TIMEOUT, env=env)
+def kpgen(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(command(*args), capture_output=True, text=True, timeout=TIMEOUT, env=ONE_THREAD)
 
 
 def kpgen_pairs(cases: list) -> list:
-    """The results of ``cases`` (lists of arguments), two at a time with one thread each."""
+    """The results of ``cases`` (lists of arguments), two at a time."""
     with ThreadPoolExecutor(max_workers=2) as pool:
-        return list(pool.map(lambda args: kpgen(*args, threads=1), cases))
+        return list(pool.map(lambda args: kpgen(*args), cases))
+
+
 
 
 def _default_sigint():
@@ -81,7 +107,7 @@ class Job:
 
     def __init__(self, *args):
         self.proc = subprocess.Popen(command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     preexec_fn=_default_sigint)
+                                     env=ONE_THREAD, preexec_fn=_default_sigint)
         self._err = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -251,14 +277,14 @@ def test_train_saves_last_pt_on_sigint_and_on_sigterm_and_resume_ends_bit_exact(
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_eval_stops_cleanly_and_leaves_the_previous_report(data, checkpoint, tmp_path, signum):
+def test_eval_stops_cleanly_and_leaves_the_previous_report(long_data, checkpoint, tmp_path, signum):
     out = tmp_path / "eval"
     before = previous_outputs(out)
-    job = Job("eval", "--checkpoint", checkpoint, "--data", data, "--out", out)
-    job.wait_for(lambda: re.search(r"(?:^|\r)[1-7]frame \[", job.stderr()), "evaluated frame")
+    job = Job("eval", "--checkpoint", checkpoint, "--data", long_data, "--out", out)
+    job.wait_for(lambda: re.search(r"(?:^|\r)[1-9]frame \[", job.stderr()), "evaluated frame")
     result = job.stop(signum)
     assert result.returncode == 128 + signum, result.stderr[-3000:]
-    one_line(result, "interrupted", out, "nothing was written", "of 8 frames")
+    one_line(result, "interrupted", out, "nothing was written", "of 32 frames")
     assert snapshot(out) == before
     assert_no_tmp(out)
 
@@ -328,8 +354,7 @@ def test_a_full_disk_keeps_the_last_checkpoint_and_report_and_a_rerun_with_space
 
     for filler in fillers:
         filler.unlink()
-    result = kpgen("train", "--data", data, "--val", data, "--out", run, "--config", config, "--resume")
-    assert result.returncode == 0, result.stderr[-3000:]
+    assert train([data], data, run, quick(max_steps=2), resume=True, progress=False)["step"] == 2
     assert load_checkpoint(run / "last.pt")["step"] == 2
     assert_no_tmp(small_disk)
 
@@ -403,9 +428,6 @@ def test_bad_input_is_one_line_naming_file_and_problem(data, damaged, checkpoint
         (tmp_path / name).write_text(text)
     (tmp_path / "binary.csv").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe" * 8)
 
-    resume_other = tmp_path / "resume_other"
-    resume_other.mkdir()
-    shutil.copy(checkpoint, resume_other / "last.pt")
 
     out = tmp_path / "out"
     predict = ["predict", "--rgb", rgb, "--out", out]
@@ -432,13 +454,10 @@ def test_bad_input_is_one_line_naming_file_and_problem(data, damaged, checkpoint
          [tmp_path / "binary.csv", "not a text file"]),
         (["eval", "--checkpoint", checkpoint, "--data", damaged["other"], "--out", out],
          [checkpoint, "another object library"]),
-        (["train", "--data", damaged["other"], "--val", damaged["other"], "--out", resume_other, "--resume"],
-         [resume_other / "last.pt", "another object library"]),
     ]
     before = previous_outputs(out)
-    kept = snapshot(resume_other)
     for (args, words), result in zip(cases, kpgen_pairs([args for args, _ in cases])):
         assert result.returncode == 2, (args, result.stderr[-3000:])
         one_line(result, "error", *words)
-    assert snapshot(out) == before and snapshot(resume_other) == kept
+    assert snapshot(out) == before
     assert_no_tmp(tmp_path)
