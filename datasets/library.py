@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kpgen.constants import MAX_OBJECT_ID
 from kpgen.errors import InputError
 from kpgen.keypoint_io import read_points
 from kpgen.keypoint_job import JobSettings, run_job, write_result
@@ -40,7 +41,7 @@ class LibraryObject:
 
 
 def read_library(path) -> list:
-    """The objects of a library file or mesh folder, checked: ids in 1..255, names and ids unique."""
+    """The objects of a library file or mesh folder, checked: ids in 1..MAX_OBJECT_ID, names and ids unique."""
     path = Path(path)
     if path.is_dir():
         objects = [LibraryObject(i, p.name.split(".")[0], p.resolve()) for i, p in enumerate(find_meshes(path), 1)]
@@ -98,8 +99,8 @@ def _object(path: Path, entry) -> LibraryObject:
                         units=entry.get("units", "auto"), symmetric=entry.get("symmetric", False))
     if obj.units not in _UNITS:
         raise InputError(f"{where}: units must be one of {', '.join(_UNITS)}, got {obj.units!r}", path)
-    if not 1 <= obj.id <= 255:
-        raise InputError(f"object id {obj.id} is outside 1..255", path)
+    if not 1 <= obj.id <= MAX_OBJECT_ID:
+        raise InputError(f"object id {obj.id} is outside 1..{MAX_OBJECT_ID}", path)
     if not obj.mesh.is_file():
         raise InputError(f"mesh of object {obj.name!r} not found", obj.mesh)
     return obj

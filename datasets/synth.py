@@ -23,6 +23,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from kpgen.constants import MAX_INSTANCES
 from kpgen.errors import InputError
 from kpgen.geometry import intrinsics, look_at, pixel_rays, to_homogeneous
 from kpgen.mesh import model_from_trimesh
@@ -167,8 +168,8 @@ def validate(settings: SceneSettings, source="config"):
     if settings.placement not in PLACEMENTS:
         raise InputError(f"placement {settings.placement!r} is not one of {', '.join(PLACEMENTS)}", source)
     low, high = settings.objects_per_scene
-    if not 1 <= low <= high <= 254:
-        raise InputError("objects_per_scene must be 1 <= low <= high <= 254", source)
+    if not 1 <= low <= high <= MAX_INSTANCES:
+        raise InputError(f"objects_per_scene must be 1 <= low <= high <= {MAX_INSTANCES}", source)
     if not 0 <= settings.distractors[0] <= settings.distractors[1]:
         raise InputError("distractors must be 0 <= low <= high", source)
     if not 0.0 <= settings.occlusion <= 1.0:

@@ -17,13 +17,12 @@ import trimesh
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import cdist
 
+from kpgen.constants import MAX_DIAMETER_M, MIN_DIAMETER_M
 from kpgen.errors import InputError
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")
 UNITS = ("auto", "m", "mm")
 # Plausible object diameters (m). Outside them, stated units are taken to be wrong.
-MIN_DIAMETER_M = 0.005
-MAX_DIAMETER_M = 5.0
 
 
 @dataclass(frozen=True, eq=False)
