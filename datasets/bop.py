@@ -23,6 +23,7 @@ means nothing stands in front of it).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -38,12 +39,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpgen.errors import InputError
+from kpgen.errors import InputError, raise_pending_stop
 from kpgen.datasets.holefill import fill_depth
 from kpgen.render.silhouette import mask_extent, silhouette
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, MANIFEST, Dataset, Sample, depth_to_mm, mm_to_depth, read_manifest,
-    ShardWriter, shard_name, write_manifest, os_reason,
+    ShardWriter, os_reason, sha256_file, shard_name, stops_deferred, write_manifest,
 )
 
 __all__ = ["from_bop", "scan_split", "read_frame", "frame_sample", "export_bop", "bop_bbox", "shard_box",
@@ -58,6 +59,22 @@ UNCOLOURED_GREY = 178  # the renderer's colour (0.7) for meshes without appearan
 SCENE_NAME = re.compile(r"[0-9]{6}")  # BOP scene folders: 000000 .. 999999
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 ROTATION_TOLERANCE = 0.02  # most |R R^T - I| of a cam_R_m2c (BOP files round to about 1e-3)
+
+
+def _stop_signals_first(function):
+    """A stop signal (SIGINT, SIGTERM) that arrived during ``function`` is what it raises, also
+    where the signal surfaced as another error: an extension module being imported turns it
+    into an ImportError, a ctypes call (PyOpenGL's) into an ArgumentError."""
+
+    @functools.wraps(function)
+    def stopped_first(*args, **kwargs):
+        try:
+            return function(*args, **kwargs)
+        except BaseException:
+            raise_pending_stop()
+            raise
+
+    return stopped_first
 
 
 # =========================================================================== import
@@ -156,6 +173,7 @@ def scan_split(bop_dir, split: str, scenes=None) -> SplitScan:
     return SplitScan(scene_ids, frames, masks, skipped, dict(sorted(present.items())), missing, symmetric, notes)
 
 
+@_stop_signals_first
 def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n_keypoints: int = 8,
              renderer=None, progress=None, visib_tolerance_mm: float = VISIB_TOLERANCE_MM) -> dict:
     """Convert the BOP scenes of ``split`` into a kpgen dataset (shards + manifest) in ``out_dir``.
@@ -206,10 +224,12 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
     if shard_size < 1:
         raise InputError(f"shard_size must be at least 1, got {shard_size}")
     scan = scan_split(bop_dir, split, scenes)
-    # Imported once the input is known to be sound (they take a second): meshes, SIFT-FPS, renderer.
-    from kpgen.datasets.library import LibraryObject, library_entries
-    from kpgen.mesh import load_model
-    from kpgen.render.renderer import shared_renderer
+    # Imported once the input is known to be sound (they take a second): meshes, SIFT-FPS, renderer;
+    # not broken off by a stop signal (an interrupted import of open3d makes the process exit 1).
+    with stops_deferred():
+        from kpgen.datasets.library import LibraryObject, library_entries
+        from kpgen.mesh import load_model
+        from kpgen.render.renderer import shared_renderer
 
     frames, notes = scan.frames, list(scan.notes)
     library = [LibraryObject(i, f"obj_{i:06d}", mesh, units="mm", symmetric=scan.symmetric[i])
@@ -227,15 +247,17 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
     renderer = renderer or shared_renderer()
     base["objects"] = library_entries(library, n_keypoints, renderer) if library else []
     models = {o.id: load_model(o.mesh, units="mm", name=o.name) for o in library}
-    done = _resumable_shards(out_dir, old, base["objects"])
+    done = _resumable_shards(out_dir, old, base["objects"], notes)
     shards, dropped = list(done), 0
     write_manifest(out_dir, dict(base, shards=done))
     try:
         finished = sum(len(chunk) for chunk, _, _ in plan[:len(done)])
         for chunk, max_instances, (height, width) in plan[len(done):]:
-            writer = ShardWriter(out_dir / shard_name(len(shards)), len(chunk), height, width, max_instances)
+            writer = None
             try:
+                writer = ShardWriter(out_dir / shard_name(len(shards)), len(chunk), height, width, max_instances)
                 for position, frame in enumerate(chunk):
+                    raise_pending_stop()  # a stop signal that landed in a finaliser was swallowed there
                     sample, lost = frame_sample(frame, models, renderer, visib_tolerance_mm)
                     if sample.rgb.shape[:2] != (height, width):
                         raise InputError(f"image is {sample.rgb.shape[1]}x{sample.rgb.shape[0]}, its header "
@@ -245,8 +267,10 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
                     finished += 1
                     if progress is not None:
                         progress(finished, len(frames))
+                raise_pending_stop()
             except BaseException:
-                writer.abort()
+                if writer is not None:
+                    writer.abort()
                 raise
             shards.append(writer.close())
             write_manifest(out_dir, dict(base, shards=shards))
@@ -286,8 +310,10 @@ def _previous_run(out_dir: Path, base: dict) -> dict | None:
     return None
 
 
-def _resumable_shards(out_dir: Path, old: dict | None, objects: list) -> list:
-    """The shard entries of the earlier run that can be kept: those listed whose files exist."""
+def _resumable_shards(out_dir: Path, old: dict | None, objects: list, notes: list) -> list:
+    """The shard entries of the earlier run that can be kept: the first ones listed, in
+    order, whose files are there with the listed checksum (from the first missing or
+    damaged one on, the shards are written again, said in ``notes``)."""
     if old is None:
         return []
     if [(o.get("id"), o.get("mesh_sha256")) for o in old.get("objects", [])] != [
@@ -295,8 +321,12 @@ def _resumable_shards(out_dir: Path, old: dict | None, objects: list) -> list:
         raise InputError("folder holds a conversion with other object models; choose an empty or new folder",
                          out_dir)
     done = []
-    for entry in old.get("shards", []):
-        if not (out_dir / entry["file"]).is_file():
+    for k, entry in enumerate(old.get("shards", [])):
+        path = out_dir / entry["file"]
+        if entry["file"] != shard_name(k) or not path.is_file():
+            break
+        if sha256_file(path) != entry["sha256"]:
+            notes.append(f"{path} was damaged since it was written: it and the shards after it are written again")
             break
         done.append(entry)
     return done
@@ -724,6 +754,7 @@ def _silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, he
 # =========================================================================== export
 
 
+@_stop_signals_first
 def export_bop(dataset_dir, bop_dir, split: str = "test", renderer=None, keypoint_files: bool = True) -> dict:
     """Write the kpgen dataset ``dataset_dir`` as a BOP folder ``bop_dir`` (refused when it
     exists and is not empty). Written to a temporary sibling folder and renamed at the end.
@@ -744,8 +775,9 @@ def export_bop(dataset_dir, bop_dir, split: str = "test", renderer=None, keypoin
     Meshes load from the manifest objects' "mesh" paths and "units". Returns a summary:
     bop_dir, split, scenes, images, instances, objects, notes.
     """
-    from kpgen.mesh import load_model  # imported when used: meshes, renderer
-    from kpgen.render.renderer import shared_renderer
+    with stops_deferred():  # imported when used (meshes, renderer), whole (see from_bop)
+        from kpgen.mesh import load_model
+        from kpgen.render.renderer import shared_renderer
 
     dataset = Dataset(dataset_dir)
     bop_dir = Path(bop_dir).absolute()
@@ -795,6 +827,7 @@ def export_bop(dataset_dir, bop_dir, split: str = "test", renderer=None, keypoin
                 (scene_dir / sub).mkdir(parents=True)
             scene_gt, scene_camera, scene_info = {}, {}, {}
             for im_id in range(len(reader)):
+                raise_pending_stop()  # a stop signal that landed in a finaliser was swallowed there
                 sample = reader[im_id]
                 height, width = sample.depth.shape
                 K = np.asarray(sample.K, dtype=np.float64)
@@ -835,22 +868,21 @@ def export_bop(dataset_dir, bop_dir, split: str = "test", renderer=None, keypoin
             _write_json(scene_dir / "scene_gt_info.json", scene_info)
         if camera is not None:
             _write_json(tmp / "camera.json", camera)
+        raise_pending_stop()
         if bop_dir.exists():
             bop_dir.rmdir()
         os.replace(tmp, bop_dir)
-    except OSError as error:  # a folder not made, the rename refused
+    except BaseException as error:
         shutil.rmtree(tmp, ignore_errors=True)
-        where = Path(error.filename) if error.filename else bop_dir
-        raise InputError(f"cannot write ({os_reason(error)}); nothing was exported", _final(where, tmp, bop_dir)) \
-            from None
-    except InputError as error:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if error.path and Path(error.path).is_relative_to(tmp):  # a file of the export not written
+        raise_pending_stop()  # a stop signal that surfaced as another error: not the one to report
+        if isinstance(error, OSError):  # a folder not made, the rename refused
+            where = Path(error.filename) if error.filename else bop_dir
+            raise InputError(f"cannot write ({os_reason(error)}); nothing was exported",
+                             _final(where, tmp, bop_dir)) from None
+        if isinstance(error, InputError) and error.path and Path(error.path).is_relative_to(tmp):
+            # a file of the export not written
             raise InputError(f"{error.problem}; nothing was exported", _final(Path(error.path), tmp, bop_dir)) \
                 from None
-        raise
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
         raise
     return {"bop_dir": str(bop_dir), "split": split, "scenes": len(dataset.shards), "images": images,
             "instances": instances, "objects": sorted(models), "notes": notes}

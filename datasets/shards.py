@@ -11,6 +11,8 @@ import hashlib
 import json
 import os
 import re
+import signal
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,6 +163,35 @@ class _ShardFile:
             os.close(fd)
 
 
+@contextmanager
+def stops_deferred():
+    """SIGINT and SIGTERM held back during the block: for code that an exception must not
+    break off, such as the HDF5 library calling into Python (`_ShardFile`, and the flushes
+    that freeing an h5py object starts), where an interrupt would leave the library's state
+    broken (tracebacks, a crash at exit), or the import of an extension module. A signal that
+    arrives meanwhile is handled as it would have been as soon as the block ends. Python runs
+    signal handlers in the main thread only, so elsewhere there is nothing to hold back."""
+    stops = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in stops} if threading.current_thread() is threading.main_thread() else {}
+    if not previous or any(handler is None for handler in previous.values()):
+        yield
+        return
+    held = []
+    for s in stops:
+        signal.signal(s, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if held:
+            handler = previous[held[0]]
+            if callable(handler):
+                handler(held[0], None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), held[0])
+
+
 def _fsync_folder(folder: Path):
     """Make a rename in ``folder`` durable (best effort: not every file system allows it)."""
     try:
@@ -231,9 +262,10 @@ class ShardWriter:
         """Run ``step``; on any failure or interrupt drop the shard, an OSError (also one a
         write kept) raised as `InputError` naming the shard."""
         try:
-            result = step(*args)
-            if self._io is not None:
-                self._io.raise_kept()
+            with stops_deferred():  # a signal held back is raised at its end, inside this try
+                result = step(*args)
+                if self._io is not None:
+                    self._io.raise_kept()
             return result
         except BaseException as error:
             kept = self._io.interrupt if self._io is not None else None
@@ -278,20 +310,21 @@ class ShardWriter:
     def abort(self):
         """Drop the unfinished shard (also when an interrupt or a failed write left the HDF5
         handle unclosable). Safe to call more than once."""
-        file, self._file = self._file, None
-        try:
-            if file is not None:
-                try:
-                    file.close()
-                except Exception:  # the shard is dropped anyway
-                    pass
-        finally:
-            if self._io is not None:
-                try:
-                    self._io.close()
-                except OSError:
-                    pass
-            self.tmp.unlink(missing_ok=True)
+        with stops_deferred():
+            file, self._file = self._file, None
+            try:
+                if file is not None:
+                    try:
+                        file.close()
+                    except Exception:  # the shard is dropped anyway
+                        pass
+            finally:
+                if self._io is not None:
+                    try:
+                        self._io.close()
+                    except OSError:
+                        pass
+                self.tmp.unlink(missing_ok=True)
 
 
 def write_shard(path, samples: list, compression_level: int = 1) -> dict:

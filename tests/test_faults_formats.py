@@ -206,7 +206,8 @@ def many(root) -> Path:
 def converted(many, root) -> Path:
     """`from-bop` of ``many``, uninterrupted, one frame a shard: the reference."""
     out = root / "converted"
-    assert summary_of(run("shards", "from-bop", many, "--split", "test", "--out", out, "--shard-size", 1))["shards"] == MANY
+    result = run("shards", "from-bop", many, "--split", "test", "--out", out, "--shard-size", 1)
+    assert summary_of(result)["shards"] == MANY
     return out
 
 
@@ -345,6 +346,16 @@ def test_from_bop_interrupted_stops_cleanly_and_the_rerun_completes(many, conver
     assert (out / "manifest.json").read_bytes() == (converted / "manifest.json").read_bytes()
     for k in range(MANY):
         assert (out / shard_name(k)).read_bytes() == (converted / shard_name(k)).read_bytes()
+
+
+def test_from_bop_rerun_writes_a_damaged_listed_shard_again(many, converted, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(converted, out)
+    flip_in(out / shard_name(3), "rgb")
+    result = run("shards", "from-bop", many, "--split", "test", "--out", out, "--shard-size", 1)
+    assert summary_of(result)["shards_resumed"] == 3
+    assert f"kpgen: {out / shard_name(3)} was damaged since it was written" in result.stderr, detail(result)
+    assert files_of(out) == files_of(converted)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
