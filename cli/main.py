@@ -10,7 +10,8 @@ from pathlib import Path
 
 import click
 
-from kpgen.errors import InputError, Interrupted, KpgenError, handle_stop_signals, signal_of
+from kpgen.errors import InputError, Interrupted, KpgenError
+from kpgen.signals import handle_stop_signals, signal_of
 
 ERROR_EXIT = 2
 
@@ -72,7 +73,7 @@ def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, s
     """Choose SIFT-FPS keypoints for each mesh and write FFB6D keypoint files."""
     from functools import partial
 
-    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.io import prepare_output_dir
     from kpgen.keypoint_job import JobSettings, run_batch
     from kpgen.mesh import find_meshes
     from kpgen.render.renderer import shared_renderer
@@ -171,7 +172,7 @@ def info_command(mesh, units):
 def examples_command(out_dir, seed):
     """Write the built-in textured example objects (a labelled can, a printed box) as GLB files."""
     from kpgen.examples import write_examples
-    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.io import prepare_output_dir
 
     for path in write_examples(prepare_output_dir(out_dir), seed=seed):
         click.echo(str(path))

@@ -59,7 +59,7 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
 
     from kpgen.datasets.generate import Job, generate
     from kpgen.datasets.synth import settings_from_dict
-    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.io import prepare_output_dir
 
     settings = settings_from_dict(_read_config(config), config or "defaults")
     prepare_output_dir(out)

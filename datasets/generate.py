@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from kpgen.errors import InputError, raise_pending_stop
+from kpgen.errors import InputError
+from kpgen.signals import raise_pending_stop
 from kpgen.mesh import load_model
 from kpgen.render.renderer import shared_renderer
 from kpgen.workers import WorkerPool

@@ -1,7 +1,6 @@
 """User-facing errors: the CLI prints them as one line and exits non-zero, never a traceback."""
 
 import signal
-import sys
 
 
 class KpgenError(Exception):
@@ -37,47 +36,3 @@ class Interrupted(KpgenError):
     def __init__(self, message: str, signum: int = signal.SIGINT):
         self.signum = signum
         super().__init__(message)
-
-
-def signal_of(interrupt: KeyboardInterrupt) -> int:
-    """The signal behind a KeyboardInterrupt: SIGTERM for `Terminated`, else SIGINT."""
-    return getattr(interrupt, "signum", signal.SIGINT)
-
-
-_received = []
-
-
-def _stop(signum, frame):
-    _received.append(signum)
-    raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
-
-
-def _quiet_about_swallowed_stops(unraisable):
-    """An interrupt swallowed in a finaliser is raised again by `raise_pending_stop`, so
-    Python need not print its traceback; anything else goes to the default hook."""
-    if not isinstance(unraisable.exc_value, KeyboardInterrupt):
-        sys.__unraisablehook__(unraisable)
-
-
-def handle_stop_signals():
-    """From now on SIGINT raises KeyboardInterrupt and SIGTERM `Terminated` in this
-    process's main thread, and both are remembered for `raise_pending_stop`."""
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    sys.unraisablehook = _quiet_about_swallowed_stops
-
-
-def raise_pending_stop():
-    """Raise again a stop signal that arrived but was swallowed: Python ignores an exception
-    raised in a finaliser or weakref callback, and a signal can land in one. Long loops call
-    this at each unit of work."""
-    if _received:
-        signum = _received[-1]
-        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
-
-
-def leave_signals_to_parent():
-    """For pool workers: ignore SIGINT and SIGTERM, which reach the whole process group; the
-    parent shuts the pool down and decides what is kept."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -6,7 +6,6 @@ NAME_keypoints.png. All of a run's files appear together or not at all.
 """
 
 import json
-import os
 from importlib import metadata
 from pathlib import Path
 
@@ -100,41 +99,3 @@ def keypoint_files(name: str, model, selection, record: dict, picture_png: bytes
     if picture_png is not None:
         files[f"{name}_keypoints.png"] = picture_png
     return files
-
-
-def prepare_output_dir(path) -> Path:
-    """Create ``path`` if needed and prove it is writable, before any work is done."""
-    path = Path(path)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".kpgen-write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as error:
-        raise InputError(f"output folder is not writable ({error.strerror or error})", path) from None
-    return path
-
-
-def write_all_or_nothing(folder: Path, files: dict):
-    """Write ``files`` (name -> bytes) into ``folder``: each to a temporary name first, then
-    all renamed; on any failure or interrupt the temporaries are removed, no file is
-    half-written and the files already there stay as they were."""
-    temporaries = []
-    try:
-        for name, data in files.items():
-            tmp = folder / f".{name}.tmp"
-            temporaries.append((tmp, folder / name))
-            try:
-                with open(tmp, "wb") as handle:
-                    handle.write(data)
-                    handle.flush()
-                    os.fsync(handle.fileno())
-            except OSError as error:
-                raise InputError(f"cannot write keypoint file ({error.strerror or error}); the files "
-                                 f"there before are unchanged", folder / name) from None
-        for tmp, final in temporaries:
-            os.replace(tmp, final)
-    except BaseException:
-        for tmp, _ in temporaries:
-            tmp.unlink(missing_ok=True)
-        raise

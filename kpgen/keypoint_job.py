@@ -17,9 +17,11 @@ from scipy.spatial.transform import Rotation
 
 from kpgen.contact_sheet import contact_sheet
 from kpgen.detect import detect, inner_mask, make_detector
-from kpgen.errors import InputError, KpgenError, raise_pending_stop
+from kpgen.errors import InputError, KpgenError
+from kpgen.signals import raise_pending_stop
 from kpgen.geometry import square_intrinsics
-from kpgen.keypoint_io import build_record, keypoint_files, write_all_or_nothing
+from kpgen.io import write_all_or_nothing
+from kpgen.keypoint_io import build_record, keypoint_files
 from kpgen.lift import SurfaceCaster
 from kpgen.mesh import load_model
 from kpgen.select import SelectSettings, View, holdout_report, lift_detections, select_keypoints
@@ -157,7 +159,7 @@ def write_result(result: JobResult, out_dir, vis: bool = False) -> list:
         picture = cv2.imencode(".png", sheet[..., ::-1])[1].tobytes()
     files = keypoint_files(model.name, model, selection, record, picture)
     out_dir = Path(out_dir)
-    write_all_or_nothing(out_dir, files)
+    write_all_or_nothing(out_dir, files, "keypoint file")
     return [out_dir / name for name in files]
 
 

@@ -9,7 +9,7 @@ import signal
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
-from kpgen.errors import leave_signals_to_parent
+from kpgen.signals import leave_signals_to_parent
 
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
