@@ -74,7 +74,7 @@ def export_bop_command(dataset, bop_dir, split):
 def from_bop_command(bop_dir, split, scenes, out, shard_size):
     """Convert real BOP data (LM, LM-O, YCB-V, T-LESS layouts) into shards, with filled depth."""
     from kpgen.datasets.bop import from_bop
-    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.io import prepare_output_dir
 
     try:
         scene_ids = [int(s) for s in scenes.split(",") if s.strip()] or None

@@ -39,7 +39,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpgen.errors import InputError, raise_pending_stop
+from kpgen.errors import InputError
+from kpgen.signals import raise_pending_stop
 from kpgen.datasets.holefill import fill_depth
 from kpgen.render.silhouette import mask_extent, silhouette
 from kpgen.datasets.shards import (
