@@ -34,9 +34,11 @@ from scipy.spatial.transform import Rotation
 
 from kpgen.datasets.augment import AugmentConfig
 from kpgen.datasets.camera_knn import CameraKNN
-from kpgen.datasets.ffb6d_input import STAGES, CNNMap, FFB6DDataset, InputConfig, ObjectTable, build_inputs, collate
+from kpgen.datasets.ffb6d_input import (STAGES, CNNMap, FFB6DDataset, InputConfig, ObjectTable, build_inputs, collate,
+                                        depth_from_mm)
 from kpgen.datasets.shards import FORMAT, FORMAT_VERSION, Sample, write_manifest, write_shard
 from kpgen.datasets.textures import procedural_image
+from kpgen.timing import StageTimer
 
 H, W = 480, 640
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
@@ -106,13 +108,13 @@ def stage_times(folder, augment, runs):
     per_run = []
     for run in range(runs + 1):  # the first pass warms caches and is dropped
         ds.set_epoch(run)
-        ds.timings = {}
+        ds.timings = StageTimer()
         start = time.perf_counter()
         for i in range(len(ds)):
             ds[i]
         total = time.perf_counter() - start
         if run:
-            per_run.append({**{k: v / len(ds) for k, v in ds.timings.items()}, "total": total / len(ds)})
+            per_run.append({**{k: v / len(ds) for k, v in ds.timings.seconds.items()}, "total": total / len(ds)})
     keys = ["read", *(s for s in STAGES if s != "read"), "total"]
     return {k: statistics.median(r.get(k, 0.0) for r in per_run) for k in keys}
 
@@ -135,7 +137,7 @@ def loader_rate(folder, workers, runs, batch_size=4):
 def index_searches(sample: Sample, config: InputConfig) -> list:
     """(points (N,3), queries (Q,3), k) of every 3D index search `build_inputs` runs on ``sample``."""
     x = build_inputs(sample, ObjectTable(library()), config, rng=0)
-    depth = sample.depth_filled.astype(np.float32) * np.float32(0.001)
+    depth = depth_from_mm(sample.depth_filled)
     xyz, k = x["xyz"], config.knn
     searches = []
     for i in range(config.n_stages):

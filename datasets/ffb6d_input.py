@@ -1,8 +1,9 @@
 """The FFB6D input pipeline: from one shard sample to the network's inputs.
 
-`build_inputs` turns a `kpgen.datasets.shards.Sample` into a dict of numpy arrays,
-`FFB6DDataset` does it for the samples of one or more dataset folders (a
-`torch.utils.data.Dataset`), and `collate` stacks such dicts into torch tensors.
+`frame_inputs` turns one RGB-D frame (colour, hole-filled depth in metres, K) into the network's
+inputs, a dict of numpy arrays; `build_inputs` does it for a `kpgen.datasets.shards.Sample` and
+adds the training targets; `FFB6DDataset` does that for the samples of one or more dataset
+folders (a `torch.utils.data.Dataset`), and `collate` stacks such dicts into torch tensors.
 
 The contract (field names and shapes; N = ``InputConfig.n_points``, N_0 = N,
 N_{i+1} = N_i // ``sub_sampling``, i = 0..``n_stages``; H, W the image size; k =
@@ -23,7 +24,8 @@ pool              list of n_stages int64          KNN of each stage-(i+1) point 
 up                list of n_stages int64 (N_i,1)  nearest stage-(i+1) point of each stage-i point
 r2p_enc, p2r_enc  lists, one per encoder fusion   see "Fusion" below
 r2p_dec, p2r_dec  lists, one per decoder fusion
-labels            int64 (N,)                      obj_id of the point's instance, 0 = background
+labels            int64 (N,)                      targets (`build_inputs` only, not `frame_inputs`):
+                                                  obj_id of the point's instance, 0 = background
 instance          int64 (N,)                      instance of the point (0..M-1), -1 = background
 keypoint_offset   float32 (n_kp,N,3)              keypoint (camera frame) minus point, on object
                                                   points; 0 elsewhere
@@ -53,18 +55,11 @@ one point stage p. Its XYZ map is the camera-frame XYZ of the (filtered) filled 
   without depth, the stage-p point nearest in the image plane (pixel distance between the
   pixel's source position floor(c*W/W_s), floor(r*H/H_s) and the point's pixel).
 
-Default fusions (``InputConfig``):
-
-- encoder ``enc_fusions = ((4, 1), (8, 2), (8, 3), (8, 4))``: encoder fusion s (s = 0..3)
-  pairs point stage s+1 (the points after the s-th sub-sampling, as in FFB6D's RandLA-Net
-  encoder) with the CNN map of stride ``enc_strides[s]`` = (4, 8, 8, 8) (ResNet34-PSPNet:
-  stride 4 after the stem, then stride 8 with dilation).
-- decoder ``dec_fusions = ((4, 3), (2, 2), (2, 1))``: decoder fusion s (s = 0..2) pairs point
-  stage (3, 2, 1)[s] (the decoder's upsampled points) with the CNN map of stride (4, 2, 2)[s]
-  (after PSPNet's first and second x2 up-sampling and its 1x1 convolution), as the official
-  FFB6D and `kpgen.model` do (`kpgen.model.inputs.pipeline_config` builds the matching
-  config). The last decoder layers (point stage 0, the full image) need no index: the network
-  gathers full-image CNN features with ``choose``.
+The fusions are the seven stages of `FUSIONS`, the one stage table of FFB6D that
+`InputConfig`'s defaults, `kpgen.model.config.FFB6DConfig`, the network's stages and
+`kpgen.model.inputs.FFB6DInputs.validate` all read: four encoder fusions (field ``*_enc``),
+then three decoder fusions (``*_dec``). The last decoder layers (point stage 0, the full image)
+need no index: the network gathers full-image CNN features with ``choose``.
 
 KNN uses `kpgen.datasets.camera_knn.CameraKNN` (exact, one core): one per point stage and per
 fusion map, each reused by every query against it.
@@ -78,7 +73,6 @@ type called with the worker's whole traceback as message), and `collate` gathers
 batch under "bad"; the trainer raises or skips them.
 """
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,8 +86,49 @@ from kpgen.datasets.camera_knn import CameraKNN
 from kpgen.datasets.shards import Dataset as ShardDataset
 from kpgen.datasets.shards import UnreadableSample
 from kpgen.geometry import backproject_pixels, normals_at
+from kpgen.timing import StageTimer
 
 STAGES = ("read", "augment", "points", "knn", "fusion", "targets")
+
+
+@dataclass(frozen=True)
+class Fusion:
+    """One fusion stage of FFB6D: the CNN feature map of ``stride`` S (H/S x W/S, `map_size`)
+    meets the points of ``point_level`` (N_level of them, `point_pyramid`)."""
+
+    name: str
+    stride: int
+    point_level: int
+
+
+# The fusion stages of FFB6D in the order the network runs them: the four encoder stages
+# (after each RandLA-Net sub-sampling), then the three decoder stages (the decoder's upsampled
+# points). The official ffb6d.py pairs its cnn_ds_stages and cnn_up_stages with the point
+# stages the same way. The one table of it: InputConfig, FFB6DConfig, the network's stages
+# (kpgen.model.ffb6d) and FFB6DInputs.validate read it from here.
+FUSIONS = (
+    Fusion("enc0/layer1", 4, 1),  # ResNet layer1 (stride 4 after the stem) | N_1
+    Fusion("enc1/layer2", 8, 2),  # ResNet layer2                           | N_2
+    Fusion("enc2/layer3+4", 8, 3),  # ResNet layer3 + layer4 (dilated, stride stays 8) | N_3
+    Fusion("enc3/psp", 8, 4),  # PSPNet pyramid pooling                   | N_4
+    Fusion("dec0/up_1", 4, 3),  # PSPNet up_1 (x2)                         | N_3
+    Fusion("dec1/up_2", 2, 2),  # PSPNet up_2 (x2)                         | N_2
+    Fusion("dec2/conv", 2, 1),  # the 1x1 convolution after up_2           | N_1
+)
+ENCODER_FUSIONS = 4  # FUSIONS[:4] are the encoder's, FUSIONS[4:] the decoder's
+POINT_STAGES = 4  # RandLA-Net encoder stages, each sub-sampling: point levels 0..4
+
+
+def point_pyramid(n_points: int, sub_sampling: int, stages: int = POINT_STAGES) -> list:
+    """[N_0, ..., N_stages]: N_0 = ``n_points``, N_{i+1} = N_i // ``sub_sampling``."""
+    sizes = [int(n_points)]
+    for _ in range(stages):
+        sizes.append(sizes[-1] // sub_sampling)
+    return sizes
+
+
+def _pairs(fusions) -> tuple:
+    return tuple((f.stride, f.point_level) for f in fusions)
 
 
 @dataclass(frozen=True)
@@ -103,7 +138,8 @@ class InputConfig:
     n_points: N, points per sample. min_points: fewer pixels with valid depth than this raise
     ValueError. max_depth: metres; filled depth beyond it counts as no depth. n_stages: point
     encoder stages, each sub-sampling by ``sub_sampling``. knn: neighbours per point (neighbors,
-    pool) and pixels per point (r2p). enc_fusions / dec_fusions: (cnn_stride, point_stage) pairs.
+    pool) and pixels per point (r2p). enc_fusions / dec_fusions: (cnn_stride, point_stage) pairs,
+    by default those of `FUSIONS` (what the network reads).
     normal_filter_px: diameter of the edge-preserving (bilateral) filter applied to the depth
     before `normals_from_depth` (0 = none); normal_filter_depth_m: its range sigma in metres;
     normal_filter_sigma_px: its spatial sigma. The filter is for normals only: xyz stays the
@@ -116,11 +152,11 @@ class InputConfig:
     n_points: int = 12288
     min_points: int = 400
     max_depth: float = 6.0
-    n_stages: int = 4
+    n_stages: int = POINT_STAGES
     sub_sampling: int = 4
     knn: int = 16
-    enc_fusions: tuple = ((4, 1), (8, 2), (8, 3), (8, 4))
-    dec_fusions: tuple = ((4, 3), (2, 2), (2, 1))
+    enc_fusions: tuple = _pairs(FUSIONS[:ENCODER_FUSIONS])
+    dec_fusions: tuple = _pairs(FUSIONS[ENCODER_FUSIONS:])
     normal_filter_px: int = 7
     normal_filter_depth_m: float = 0.01
     normal_filter_sigma_px: float = 3.0
@@ -142,11 +178,8 @@ class InputConfig:
 
     @property
     def stage_sizes(self) -> list:
-        """[N_0, ..., N_{n_stages}]."""
-        sizes = [self.n_points]
-        for _ in range(self.n_stages):
-            sizes.append(sizes[-1] // self.sub_sampling)
-        return sizes
+        """[N_0, ..., N_{n_stages}] (`point_pyramid`)."""
+        return point_pyramid(self.n_points, self.sub_sampling, self.n_stages)
 
     @property
     def map_strides(self) -> tuple:
@@ -192,18 +225,6 @@ class ObjectTable:
         kps = np.stack([self.keypoints[int(o)] for o in obj_ids]) if len(obj_ids) else np.zeros((0, self.n_kp, 3))
         cen = np.stack([self.center[int(o)] for o in obj_ids]) if len(obj_ids) else np.zeros((0, 3))
         return kps, cen
-
-
-class _Timer:
-    def __init__(self, timings):
-        self.timings = timings
-        self.last = time.perf_counter()
-
-    def lap(self, stage):
-        now = time.perf_counter()
-        if self.timings is not None:
-            self.timings[stage] = self.timings.get(stage, 0.0) + now - self.last
-        self.last = now
 
 
 class CNNMap:
@@ -267,62 +288,104 @@ def smoothed_depth(depth: np.ndarray, config: InputConfig) -> np.ndarray:
     return np.where(depth > 0, out, np.float32(0)).astype(np.float32)
 
 
+def depth_from_mm(depth_mm: np.ndarray) -> np.ndarray:
+    """(H,W) float32 metres of a shard's (H,W) uint16 millimetre depth, as the pipeline reads it:
+    times 0.001 in float32, which differs from `kpgen.datasets.shards.mm_to_depth` (a division) in
+    the last bit for some values; trained networks saw this one, so training keeps it."""
+    return np.asarray(depth_mm).astype(np.float32) * np.float32(0.001)
+
+
 def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
                  augment: AugmentConfig | None = None, aug_rng=None, background_images=(),
-                 name: str = "sample", timings: dict | None = None) -> dict:
-    """The FFB6D inputs of one `Sample` (fields: module docstring).
+                 name: str = "sample", timings: StageTimer | None = None) -> dict:
+    """The FFB6D inputs and training targets of one `Sample` (fields: module docstring).
 
     objects: an `ObjectTable` or manifest "objects" entries. rng: Generator (or seed) for the
     point choice; aug_rng: Generator for augmentation (default: ``rng``), used only when
-    ``augment`` is given. name: how errors call the sample. timings: seconds per stage are
-    added to it (keys of `STAGES` but "read").
+    ``augment`` is given. name: how errors call the sample. timings: a `StageTimer` that adds up
+    the seconds of each stage (keys of `STAGES` but "read").
     """
     rng = np.random.default_rng(rng)
     table = objects if isinstance(objects, ObjectTable) else ObjectTable(objects)
-    timer = _Timer(timings)
-    rgb = np.asarray(sample.rgb)
-    h, w = rgb.shape[:2]
-    K = np.asarray(sample.K, dtype=np.float64)
-    depth = sample.depth_filled.astype(np.float32) * np.float32(0.001)
-    instance_map = np.asarray(sample.instance)
-    if augment is not None:
-        rgb, depth = augment_rgbd(rgb, depth, instance_map, augment,
-                                  rng if aug_rng is None else aug_rng, background_images)
-    timer.lap("augment")
+    timer = timings or StageTimer()
+    with timer("augment"):
+        rgb, depth = np.asarray(sample.rgb), depth_from_mm(sample.depth_filled)
+        instance_map = np.asarray(sample.instance)
+        if augment is not None:
+            rgb, depth = augment_rgbd(rgb, depth, instance_map, augment,
+                                      rng if aug_rng is None else aug_rng, background_images)
+    out = frame_inputs(rgb, depth, sample.K, config, rng, name, timer)
+    with timer("targets"):
+        out.update(targets(out, sample, table, instance_map, name))
+    out["seed"] = np.int64(getattr(sample, "seed", -1))
+    return out
 
-    # -- points ------------------------------------------------------------------------
-    valid = (depth > 0) & (depth <= config.max_depth)
-    depth = np.where(valid, depth, np.float32(0))
-    choose = choose_points(valid, config.n_points, config.min_points, rng, name)
-    rows, cols = np.divmod(choose, w)
-    points = np.empty((config.n_points, 9), np.float32)
+
+def frame_inputs(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, config: InputConfig = InputConfig(),
+                 rng=None, name: str = "frame", timings: StageTimer | None = None) -> dict:
+    """The network's inputs of one RGB-D frame, without targets: rgb, points, choose, xyz,
+    neighbors, pool, up, r2p_enc, p2r_enc, r2p_dec, p2r_dec, K, index (-1), and xyz_maps with
+    ``config.xyz_maps`` (module docstring).
+
+    rgb (H,W,3) uint8; depth (H,W) float32 m, the hole-filled depth, 0 = none; K (3,3), used
+    as float32 (what a shard holds), so a frame gives the same inputs from a file as from a
+    dataset. rng:
+    Generator (or seed) of the point choice. ValueError starting with ``name`` when too few
+    pixels have depth. timings: as for `build_inputs`.
+    """
+    rng = np.random.default_rng(rng)
+    timer = timings or StageTimer()
+    K = np.asarray(K, dtype=np.float32).astype(np.float64)  # at the precision shards store, whoever calls
+    with timer("points"):
+        valid = (depth > 0) & (depth <= config.max_depth)
+        depth = np.where(valid, depth, np.float32(0))
+        choose = choose_points(valid, config.n_points, config.min_points, rng, name)
+        points = _point_features(rgb, depth, K, choose, config)
+        rgb_chw = np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / np.float32(255)
+    with timer("knn"):
+        xyz = [np.ascontiguousarray(points[:n, :3]) for n in config.stage_sizes]
+        stage_knn = [CameraKNN(x, K) for x in xyz]
+        neighbors, pool, up = _pyramid_indices(xyz, stage_knn, config)
+    with timer("fusion"):
+        maps = {stride: CNNMap(depth, K, stride) for stride in config.map_strides}
+        enc = [maps[s].fusion_indices(xyz[p], stage_knn[p], config.knn) for s, p in config.enc_fusions]
+        dec = [maps[s].fusion_indices(xyz[p], stage_knn[p], config.knn) for s, p in config.dec_fusions]
+    return {
+        "rgb": rgb_chw, "points": points, "choose": choose,
+        "xyz": xyz, "neighbors": neighbors, "pool": pool, "up": up,
+        "r2p_enc": [e[0] for e in enc], "p2r_enc": [e[1] for e in enc],
+        "r2p_dec": [d[0] for d in dec], "p2r_dec": [d[1] for d in dec],
+        "K": K.astype(np.float32), "index": np.int64(-1),
+        **({"xyz_maps": [maps[s].image() for s in config.map_strides]} if config.xyz_maps else {}),
+    }
+
+
+def _point_features(rgb, depth, K, choose, config: InputConfig) -> np.ndarray:
+    """(N,9) float32: xyz (m), rgb [0,1] and unit normal of the pixels ``choose``."""
+    rows, cols = np.divmod(choose, rgb.shape[1])
+    points = np.empty((len(choose), 9), np.float32)
     points[:, :3] = backproject_pixels(depth, K, rows, cols)
     points[:, 3:6] = rgb[rows, cols] / np.float32(255)
     points[:, 6:] = normals_at(smoothed_depth(depth, config), K, rows, cols)
-    rgb_chw = np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / np.float32(255)
-    timer.lap("points")
+    return points
 
-    # -- KNN pyramids ------------------------------------------------------------------
-    sizes = config.stage_sizes
-    xyz = [points[:n, :3] for n in sizes]
-    xyz = [np.ascontiguousarray(x) for x in xyz]
-    stage_knn = [CameraKNN(x, K) for x in xyz]
+
+def _pyramid_indices(xyz: list, stage_knn: list, config: InputConfig) -> tuple:
+    """(neighbors, pool, up) of the point levels ``xyz`` (module docstring)."""
     neighbors, pool, up = [], [], []
-    k = config.knn
     for i in range(config.n_stages):
-        nb = stage_knn[i].query(xyz[i], k)
+        nb = stage_knn[i].query(xyz[i], config.knn)
         neighbors.append(nb)
-        pool.append(np.ascontiguousarray(nb[:sizes[i + 1]]))
+        pool.append(np.ascontiguousarray(nb[:len(xyz[i + 1])]))
         up.append(stage_knn[i + 1].query(xyz[i], 1))
-    timer.lap("knn")
+    return neighbors, pool, up
 
-    # -- fusion indices ----------------------------------------------------------------
-    maps = {stride: CNNMap(depth, K, stride) for stride in config.map_strides}
-    enc = [maps[s].fusion_indices(xyz[p], stage_knn[p], k) for s, p in config.enc_fusions]
-    dec = [maps[s].fusion_indices(xyz[p], stage_knn[p], k) for s, p in config.dec_fusions]
-    timer.lap("fusion")
 
-    # -- labels and targets ------------------------------------------------------------
+def targets(inputs: dict, sample, table: ObjectTable, instance_map: np.ndarray, name: str = "sample") -> dict:
+    """The training targets of ``sample`` at the points of ``inputs`` (`frame_inputs`): labels,
+    instance, keypoint_offset, center_offset, obj_id, pose, keypoints_cam, center_cam."""
+    points, choose = inputs["points"], inputs["choose"]
+    n = len(choose)
     obj_id = np.asarray(sample.obj_id, dtype=np.int64)
     pose = np.asarray(sample.pose, dtype=np.float64).reshape(-1, 3, 4)
     m = len(obj_id)
@@ -331,33 +394,19 @@ def build_inputs(sample, objects, config: InputConfig = InputConfig(), rng=None,
         raise ValueError(f"{name}: the instance map names instance {int(inst.max())} but the sample has {m}")
     kp_obj, cen_obj = table.lookup(obj_id, name)
     R, t = pose[:, :, :3], pose[:, :, 3]
-    kp_cam = np.einsum("mij,mkj->mki", R, kp_obj) + t[:, None, :]
-    cen_cam = np.einsum("mij,mj->mi", R, cen_obj) + t
-    kp_cam32, cen_cam32 = kp_cam.astype(np.float32), cen_cam.astype(np.float32)
+    kp_cam32 = (np.einsum("mij,mkj->mki", R, kp_obj) + t[:, None, :]).astype(np.float32)
+    cen_cam32 = (np.einsum("mij,mj->mi", R, cen_obj) + t).astype(np.float32)
     on = inst >= 0
-    labels = np.zeros(config.n_points, np.int64)
+    labels = np.zeros(n, np.int64)
     labels[on] = obj_id[inst[on]]
-    n_kp = table.n_kp
-    keypoint_offset = np.zeros((n_kp, config.n_points, 3), np.float32)
-    center_offset = np.zeros((config.n_points, 3), np.float32)
+    keypoint_offset = np.zeros((table.n_kp, n, 3), np.float32)
+    center_offset = np.zeros((n, 3), np.float32)
     if on.any():
         p_on = points[on, :3]
         keypoint_offset[:, on] = kp_cam32[inst[on]].transpose(1, 0, 2) - p_on[None]
         center_offset[on] = cen_cam32[inst[on]] - p_on
-    timer.lap("targets")
-
-    return {
-        "rgb": rgb_chw, "points": points, "choose": choose,
-        "xyz": xyz, "neighbors": neighbors, "pool": pool, "up": up,
-        "r2p_enc": [e[0] for e in enc], "p2r_enc": [e[1] for e in enc],
-        "r2p_dec": [d[0] for d in dec], "p2r_dec": [d[1] for d in dec],
-        "labels": labels, "instance": inst,
-        "keypoint_offset": keypoint_offset, "center_offset": center_offset,
-        "obj_id": obj_id, "pose": pose.astype(np.float32), "keypoints_cam": kp_cam32,
-        "center_cam": cen_cam32, "K": K.astype(np.float32),
-        "index": np.int64(-1), "seed": np.int64(getattr(sample, "seed", -1)),
-        **({"xyz_maps": [maps[s].image() for s in config.map_strides]} if config.xyz_maps else {}),
-    }
+    return {"labels": labels, "instance": inst, "keypoint_offset": keypoint_offset, "center_offset": center_offset,
+            "obj_id": obj_id, "pose": pose.astype(np.float32), "keypoints_cam": kp_cam32, "center_cam": cen_cam32}
 
 
 class UnusableSample(InputError):
@@ -437,11 +486,31 @@ class FFB6DDataset(torch.utils.data.Dataset):
             raise ValueError(f"the datasets have different keypoint counts {sorted(counts)}")
         self._starts = np.cumsum([0] + [len(d) for d in self._datasets])
         self._backgrounds = background_files(self.augment.background_folder) if self.augment else []
-        self.timings = None  # set to a dict to accumulate seconds per stage (see STAGES)
+        self.timings = None  # set to a StageTimer to add up the seconds of each stage (see STAGES)
         self.on_error = "raise"
 
     def set_epoch(self, epoch: int):
         self.epoch = int(epoch)
+
+    def most_instances(self) -> dict:
+        """obj_id -> the most instances of that object in one sample, over every shard whose
+        obj_id column can be read (a damaged shard's samples fail, or are skipped, when read)."""
+        most = {}
+        for dataset in self._open():
+            for shard in dataset.shards:
+                try:
+                    obj_id = shard.column("obj_id")
+                except InputError:
+                    continue
+                obj_id = obj_id.reshape(len(obj_id), -1)
+                for i in np.unique(obj_id[obj_id >= 0]).tolist():
+                    most[i] = max(most.get(i, 0), int((obj_id == i).sum(axis=1).max()))
+        return most
+
+    def _open(self) -> list:
+        if self._datasets is None:
+            self._datasets = [ShardDataset(f) for f in self.folders]
+        return self._datasets
 
     def __len__(self) -> int:
         return int(self._starts[-1])
@@ -469,19 +538,15 @@ class FFB6DDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict:
         index = int(index)
         part, local = self.locate(index)
-        if self._datasets is None:
-            self._datasets = [ShardDataset(f) for f in self.folders]
-        shard, in_shard = shard_of(self._datasets[part], local)
+        shard, in_shard = shard_of(self._open()[part], local)
         name = f"{shard} sample {in_shard}"
-        start = time.perf_counter()
+        timer = self.timings or StageTimer()
         try:
-            # the raw sensor depth is not an input
-            sample = read_sample(self._datasets[part], local, skip=("depth",))
-            if self.timings is not None:
-                self.timings["read"] = self.timings.get("read", 0.0) + time.perf_counter() - start
+            with timer("read"):  # the raw sensor depth is not an input
+                sample = read_sample(self._datasets[part], local, skip=("depth",))
             choice_rng, aug_rng = self.generators(index)
             out = build_inputs(sample, self.tables[part], self.config, choice_rng, self.augment, aug_rng,
-                               self._backgrounds, name=name, timings=self.timings)
+                               self._backgrounds, name=name, timings=timer)
         except UnreadableSample as error:
             return self._bad(shard, in_shard, error)
         except ValueError as error:
@@ -517,7 +582,7 @@ def collate(batch: list) -> dict:
         good = [b for b in batch if not isinstance(b, BadItem)]
         return {**(collate(good) if good else {}), "bad": bad}
     out = {}
-    m = max(len(b["obj_id"]) for b in batch)
+    m = max(len(b["obj_id"]) for b in batch) if "obj_id" in batch[0] else 0  # frame_inputs has no targets
     for key, first in batch[0].items():
         if isinstance(first, list):
             out[key] = [_stack(key, [b[key][i] for b in batch]) for i in range(len(first))]

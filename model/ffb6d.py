@@ -63,6 +63,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from kpgen.datasets.ffb6d_input import ENCODER_FUSIONS, FUSIONS
+
 from .config import FFB6DConfig
 from .inputs import FFB6DInputs
 from .psp import PyramidPooling, UpStage
@@ -158,14 +160,14 @@ class FFB6D(nn.Module):
             c = dec[j]
         self.decoder = nn.ModuleList(dec_blocks)
 
-        self.fusion = nn.ModuleDict(dict(
-            encoder=nn.ModuleList(
-                FusionStage(cr, cp, f and cfg.fuse_r2p, f and cfg.fuse_p2r, **bn)
-                for cr, cp, f in zip(cfg.rgb_encoder_channels, pc, cfg.fuse_encoder)),
-            decoder=nn.ModuleList(
-                FusionStage(cr, cp, f and cfg.fuse_r2p, f and cfg.fuse_p2r, **bn)
-                for cr, cp, f in zip(cfg.rgb_decoder_channels, dec[:3], cfg.fuse_decoder)),
-        ))
+        # One fusion per row of FUSIONS (the stage table), pixel width x point width of its stage.
+        pixel = cfg.rgb_encoder_channels + cfg.rgb_decoder_channels
+        flags = cfg.fuse_encoder + cfg.fuse_decoder
+        stages = [FusionStage(cr, cp, f and cfg.fuse_r2p, f and cfg.fuse_p2r, **bn)
+                  for cr, cp, f in zip(pixel, pc + dec[:3], flags, strict=True)]
+        self.fusion = nn.ModuleDict(dict(encoder=nn.ModuleList(stages[:ENCODER_FUSIONS]),
+                                         decoder=nn.ModuleList(stages[ENCODER_FUSIONS:])))
+        self.rgb_stages = self._rgb_stages()
 
         c = cfg.dense_channels
         self.heads = nn.ModuleDict(dict(
@@ -181,31 +183,34 @@ class FFB6D(nn.Module):
             return rgb
         return (rgb - self.rgb_mean) / self.rgb_std
 
-    def _rgb_encoder_stage(self, i: int, x: torch.Tensor) -> torch.Tensor:
+    def _rgb_stages(self) -> tuple:
+        """The CNN side of each fusion stage, in the order of FUSIONS: the modules (of
+        ``resnet`` and ``psp``, not registered a second time) that take the previous stage's
+        map to this stage's. Shapes of ``FFB6DConfig.ycb()`` for a (B, 3, H, W) image; the
+        stem before them gives (B, 64, H/4, W/4)."""
         r, p = self.resnet, self.psp
-        if i == 0:
-            return r.layer1(x)
-        if i == 1:
-            return r.layer2(x)
-        if i == 2:
-            return r.layer4(r.layer3(x))
-        return p.drop_psp(p.ppm(x))
+        by_name = {
+            "enc0/layer1": (r.layer1,),  # stride 4, (B, 64, H/4, W/4)
+            "enc1/layer2": (r.layer2,),  # stride 8, (B, 128, H/8, W/8)
+            "enc2/layer3+4": (r.layer3, r.layer4),  # stride 8 (dilated), (B, 512, H/8, W/8)
+            "enc3/psp": (p.ppm, p.drop_psp),  # stride 8, (B, 1024, H/8, W/8)
+            "dec0/up_1": (p.up1, p.drop_up),  # stride 4, (B, 256, H/4, W/4)
+            "dec1/up_2": (p.up2, p.drop_up),  # stride 2, (B, 64, H/2, W/2)
+            "dec2/conv": (p.mid_conv,),  # stride 2, (B, 64, H/2, W/2)
+        }  # after them up_3 + final_conv: stride 1, (B, 64, H, W)
+        return tuple(by_name[f.name] for f in FUSIONS)
 
-    def _rgb_decoder_stage(self, j: int, x: torch.Tensor) -> torch.Tensor:
-        p = self.psp
-        if j == 0:
-            return p.drop_up(p.up1(x))
-        if j == 1:
-            return p.drop_up(p.up2(x))
-        return p.mid_conv(x)
+    def rgb_stage(self, s: int, x: torch.Tensor) -> torch.Tensor:
+        """The CNN map of fusion stage ``s`` (FUSIONS[s]) from the previous stage's."""
+        for module in self.rgb_stages[s]:
+            x = module(x)
+        return x
 
     def rgb_branch(self, rgb: torch.Tensor) -> torch.Tensor:
         """The RGB branch alone, without fusion: (B, 3, H, W) in [0, 1] -> (B, C, H, W)."""
         x = self.resnet.stem(self.normalize(rgb))
-        for i in range(4):
-            x = self._rgb_encoder_stage(i, x)
-        for j in range(3):
-            x = self._rgb_decoder_stage(j, x)
+        for s in range(len(FUSIONS)):
+            x = self.rgb_stage(s, x)
         return self.psp.final_conv(self.psp.up3(x))
 
     # ------------------------------------------------------------------ forward
@@ -219,9 +224,9 @@ class FFB6D(nn.Module):
         rgb = self.resnet.stem(self.normalize(inputs.rgb))
         pts = self.point_stem(inputs.points.transpose(1, 2))  # (B, C, N)
 
-        skips = []
-        for i in range(4):
-            rgb0 = self._rgb_encoder_stage(i, rgb)
+        skips = []  # point features per level: the stage-0 block output, then each fused level
+        for i in range(ENCODER_FUSIONS):  # encoder stage i ends at point level i + 1
+            rgb0 = self.rgb_stage(i, rgb)
             feat = self.encoder[i](pts, inputs.xyz[i], inputs.neighbors[i])
             if i == 0:
                 skips.append(feat)
@@ -229,11 +234,12 @@ class FFB6D(nn.Module):
             rgb, pts = enc_fuse[i](rgb0, pts0, inputs.r2p[i], inputs.p2r[i])
             skips.append(pts)
 
-        for j in range(3):
-            rgb0 = self._rgb_decoder_stage(j, rgb)
-            up = nearest_interpolate(pts, inputs.up[3 - j])
-            pts0 = self.decoder[j](torch.cat([skips[-j - 2], up], dim=1))
-            rgb, pts = dec_fuse[j](rgb0, pts0, inputs.r2p[4 + j], inputs.p2r[4 + j])
+        for j, s in enumerate(range(ENCODER_FUSIONS, len(FUSIONS))):  # up to the stage's level
+            level = FUSIONS[s].point_level
+            rgb0 = self.rgb_stage(s, rgb)
+            up = nearest_interpolate(pts, inputs.up[level])
+            pts0 = self.decoder[j](torch.cat([skips[level], up], dim=1))
+            rgb, pts = dec_fuse[j](rgb0, pts0, inputs.r2p[s], inputs.p2r[s])
 
         rgb = self.psp.final_conv(self.psp.up3(rgb))  # (B, C, H, W)
         up = nearest_interpolate(pts, inputs.up[0])

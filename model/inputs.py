@@ -1,7 +1,8 @@
 """The input contract of the FFB6D network (``kpgen.model.ffb6d.FFB6D.forward``).
 
 The input pipeline (``kpgen.datasets.ffb6d_input``) produces exactly :class:`FFB6DInputs`
-(the tests build valid random ones with brute-force KNN, ``tests/random_inputs.py``). Notation: B batch, H x W image (multiples of 8), N points, four encoder stages with
+(the tests build valid random ones with brute-force KNN, ``tests/random_inputs.py``).
+Notation: B batch, H x W image (multiples of 8), N points, four encoder stages with
 random sub-sampling by ``config.sub_sampling`` (4): N_0 = N, N_{i+1} = N_i // 4 (i = 0..3), so
 five point levels N_0..N_4 (12288, 3072, 768, 192, 48 for the full configuration).
 
@@ -9,19 +10,9 @@ Point levels (sub-sampling is chosen by the pipeline): the level-(i+1) points ar
 N_{i+1} points of level i after a seeded random shuffle of level i (the shuffle order is the
 level's point order). ``xyz[0] = points[..., :3]``.
 
-Fusion stages, s = 0..6 (``FFB6DConfig.fusion_stages`` returns the same table). Each pairs a
-CNN feature map of size H_s x W_s = H/S x W/S with the points of one level:
-
-    s  stage          CNN map (stride S)       points
-    0  encoder 0      ResNet layer1,   S=4     level 1 (N_1)
-    1  encoder 1      ResNet layer2,   S=8     level 2 (N_2)
-    2  encoder 2      ResNet layer3+4, S=8     level 3 (N_3)
-    3  encoder 3      PSP pooling,     S=8     level 4 (N_4)
-    4  decoder 0      up_1,            S=4     level 3 (N_3)
-    5  decoder 1      up_2,            S=2     level 2 (N_2)
-    6  decoder 2      1x1 conv,        S=2     level 1 (N_1)
-
-(480 x 640: 120x160, 60x80, 60x80, 60x80, 120x160, 240x320, 240x320.) The XYZ map of a stage is
+Fusion stages, s = 0..6: the rows of ``kpgen.datasets.ffb6d_input.FUSIONS``, the one stage
+table (``FFB6DConfig.fusion_stages`` gives each row's map size and switches). Each pairs a CNN
+feature map of size H_s x W_s = H/S x W/S with the points of one level. The XYZ map of a stage is
 the full-resolution camera-frame XYZ map (back-projected depth, metres) resized to H_s x W_s with
 nearest interpolation, i.e. ``xyz_map[::S, ::S]`` (pixel (v, u) of the stage map is full-image
 pixel (S*v, S*u)); pixels without depth keep xyz = 0 (as the official pipeline). Pixel indices
@@ -37,11 +28,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .config import FFB6DConfig
+from kpgen.datasets.ffb6d_input import FUSIONS, POINT_STAGES, InputConfig
 
-N_FUSION_STAGES = 7
-FUSION_STRIDES = (4, 8, 8, 8, 4, 2, 2)
-FUSION_POINT_LEVELS = (1, 2, 3, 4, 3, 2, 1)
+from .config import FFB6DConfig
 
 
 @dataclass
@@ -60,7 +49,7 @@ class FFB6DInputs:
         level-(i+1) point (the encoder max-pools stage i's features over them).
     up: 4 int64 tensors, up[i] (B, N_i, 1): the nearest level-(i+1) point of each level-i point
         (decoder nearest up-sampling).
-    r2p: 7 int64 tensors (fusion stages above), r2p[s] (B, N_l, R): the R nearest pixels of the
+    r2p: 7 int64 tensors (the fusion stages), r2p[s] (B, N_l, R): the R nearest pixels of the
         stage-s XYZ map (flat index into H_s x W_s) of each point of the stage's level l, by 3D
         distance. R = config.r2p_neighbors (16). ``None`` allowed where that stage's
         pixel-to-point fusion is switched off.
@@ -122,15 +111,16 @@ class FFB6DInputs:
 
         need("points", self.points, (b, n, config.in_channels))
         need("choose", self.choose, (b, n), h * w)
-        for name, lst, length in (("xyz", self.xyz, 5), ("neighbors", self.neighbors, 4),
-                                  ("pool", self.pool, 4), ("up", self.up, 4),
-                                  ("r2p", self.r2p, 7), ("p2r", self.p2r, 7)):
+        levels, fusions = POINT_STAGES, len(FUSIONS)
+        for name, lst, length in (("xyz", self.xyz, levels + 1), ("neighbors", self.neighbors, levels),
+                                  ("pool", self.pool, levels), ("up", self.up, levels),
+                                  ("r2p", self.r2p, fusions), ("p2r", self.p2r, fusions)):
             if len(lst) != length:
                 raise ValueError(f"{name} needs {length} tensors, got {len(lst)}")
         k = config.k_neighbors
-        for i in range(5):
+        for i in range(levels + 1):
             need(f"xyz[{i}]", self.xyz[i], (b, counts[i], 3))
-        for i in range(4):
+        for i in range(levels):
             need(f"neighbors[{i}]", self.neighbors[i], (b, counts[i], k), counts[i])
             need(f"pool[{i}]", self.pool[i], (b, counts[i + 1], k), counts[i])
             need(f"up[{i}]", self.up[i], (b, counts[i], 1), counts[i + 1])
@@ -143,12 +133,8 @@ class FFB6DInputs:
                 need(f"p2r[{s}]", self.p2r[s], (b, hs * ws, 1), nl)
 
 
-def pipeline_config(config: FFB6DConfig, **overrides):
-    """The `kpgen.datasets.ffb6d_input.InputConfig` whose indices this network reads."""
-    from kpgen.datasets.ffb6d_input import InputConfig
-
-    stages = config.fusion_stages()
-    pairs = [(st["stride"], st["point_level"]) for st in stages]
-    return InputConfig(n_points=config.n_points, n_stages=4, sub_sampling=config.sub_sampling,
-                       knn=config.k_neighbors, enc_fusions=tuple(pairs[:4]), dec_fusions=tuple(pairs[4:]),
-                       **overrides)
+def pipeline_config(config: FFB6DConfig, **overrides) -> InputConfig:
+    """The `kpgen.datasets.ffb6d_input.InputConfig` whose indices this network reads (the
+    fusions are the table's, `InputConfig`'s defaults)."""
+    return InputConfig(n_points=config.n_points, n_stages=POINT_STAGES, sub_sampling=config.sub_sampling,
+                       knn=config.k_neighbors, **overrides)

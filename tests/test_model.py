@@ -73,6 +73,27 @@ def test_tiny_shapes(tiny_inputs):
     _check_outputs(out, 2, cfg, TINY_N)
 
 
+def test_the_network_stages_follow_the_one_fusion_table(ycb_model):
+    """Each CNN stage gives the map size of its row of FUSIONS, and the input pipeline, the
+    configuration and the validation read the same rows."""
+    from kpgen.datasets.ffb6d_input import FUSIONS, InputConfig
+    from kpgen.model.inputs import pipeline_config
+
+    h, w = YCB_HW
+    stages = ycb_model.config.fusion_stages(h, w)
+    x = ycb_model.resnet.stem(torch.zeros(1, 3, h, w))
+    with torch.no_grad():
+        for s, (fusion, stage) in enumerate(zip(FUSIONS, stages, strict=True)):
+            x = ycb_model.rgb_stage(s, x)
+            assert tuple(x.shape[2:]) == stage["map_size"] == (h // fusion.stride, w // fusion.stride)
+            assert (stage["name"], stage["point_level"]) == (fusion.name, fusion.point_level)
+    inputs = pipeline_config(ycb_model.config)
+    pairs = [(st["stride"], st["point_level"]) for st in stages]
+    assert list(inputs.enc_fusions + inputs.dec_fusions) == pairs
+    assert inputs.enc_fusions == InputConfig().enc_fusions and inputs.dec_fusions == InputConfig().dec_fusions
+    assert inputs.stage_sizes == ycb_model.config.point_counts()
+
+
 def test_ycb_shapes_small_image(ycb_model):
     cfg = ycb_model.config
     inputs = random_inputs(cfg, 1, *YCB_HW, YCB_N, generator=2)
