@@ -57,13 +57,13 @@ def oracle_auc(test: Path) -> dict:
     from kpgen.datasets.shards import Dataset
     from kpgen.model import metrics
     from kpgen.model.config import FFB6DConfig
-    from kpgen.model.estimate import estimate_poses, oracle_outputs
-    from kpgen.model.evaluate import frame_ids, keypoint_table, object_models, score_frame
+    from kpgen.model.estimate import estimate_poses, keypoint_table, oracle_outputs
+    from kpgen.model.evaluate import frame_ids, library, score_frame
     from kpgen.model.inputs import pipeline_config
 
     dataset = Dataset(test)
-    models = object_models(dataset.objects)
-    table = keypoint_table(models)
+    models = {r.id: r for r in library(dataset)}
+    table = keypoint_table(models.values())
     inputs = FFB6DDataset([test], pipeline_config(FFB6DConfig.tiny(n_points=2048)), augment=None)
     records = []
     for index, frame in enumerate(frame_ids(dataset)):

@@ -1,21 +1,35 @@
-"""`kpgen model-info` and `kpgen train`."""
+"""`kpgen model-info`, `kpgen train`, `kpgen eval` and `kpgen predict`.
+
+Option defaults and choice lists come from the settings dataclasses of `kpgen.model.settings`
+(torch-free, so the command starts fast); the library is imported when a command runs.
+"""
 
 from pathlib import Path
 
 import click
 
+from kpgen.model.settings import PRESET_NAMES, EstimatorOptions, TrainConfig
+
 
 @click.command("model-info")
-@click.option("--preset", default="ycb", show_default=True, type=click.Choice(["ycb", "linemod", "tiny"]))
+@click.option("--preset", default="ycb", show_default=True, type=click.Choice(PRESET_NAMES))
 @click.option("--classes", type=click.IntRange(min=2), help="Classes including background.")
 @click.option("--keypoints", type=click.IntRange(min=1), help="Keypoints per object.")
 def model_info_command(preset, classes, keypoints):
     """Parameter count per component (ResNet, PSP, RandLA encoder/decoder, fusion, heads)."""
+    from kpgen.model.config import PRESETS
     from kpgen.model.ffb6d import describe
-    from kpgen.model.train import PRESETS
 
     overrides = {k: v for k, v in (("n_classes", classes), ("n_keypoints", keypoints)) if v}
     click.echo(describe(PRESETS[preset](**overrides)))
+
+
+def _print_config(ctx, _param, value):
+    if value and not ctx.resilient_parsing:
+        from kpgen.model.train import config_text
+
+        click.echo(config_text(), nl=False)
+        ctx.exit()
 
 
 @click.command("train")
@@ -23,11 +37,13 @@ def model_info_command(preset, classes, keypoints):
               help="Training dataset folder; repeat for several.")
 @click.option("--val", required=True, type=click.Path(path_type=Path), help="Validation dataset folder.")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Run folder.")
-@click.option("--config", type=click.Path(path_type=Path), help="Training settings (TOML).")
+@click.option("--config", type=click.Path(path_type=Path), help="Training settings (TOML; see --print-config).")
+@click.option("--print-config", is_flag=True, is_eager=True, expose_value=False, callback=_print_config,
+              help="Print every training setting with its default, as a TOML file --config reads, and exit.")
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt exactly.")
 @click.option("--backbone-weights", type=click.Path(path_type=Path),
               help="A torchvision-format ResNet34 state dict (never downloaded).")
-@click.option("--skip-bad", is_flag=True,
+@click.option("--skip-bad", is_flag=True, default=TrainConfig.skip_bad,
               help="Skip samples that cannot be read or used (damaged shards), and name them at the end "
                    "(the skip_bad setting).")
 def train_command(data, val, out_dir, config, resume, backbone_weights, skip_bad):
@@ -36,7 +52,7 @@ def train_command(data, val, out_dir, config, resume, backbone_weights, skip_bad
     Ctrl-C or SIGTERM saves OUT/last.pt and stops; --resume continues from it."""
     from dataclasses import replace
 
-    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.io import prepare_output_dir
     from kpgen.model.train import read_train_config, skipped_note, train
 
     settings = read_train_config(config)
@@ -50,28 +66,45 @@ def train_command(data, val, out_dir, config, resume, backbone_weights, skip_bad
                f"checkpoints last.pt and best.pt")
 
 
+def estimator_options(command):
+    """The `EstimatorOptions` of ``kpgen eval --checkpoint`` and ``kpgen predict`` as options."""
+    defaults = EstimatorOptions()
+    options = [
+        click.option("--min-score", default=defaults.min_score, show_default=True, type=click.FloatRange(0, 1),
+                     help="Drop instances holding a smaller share of the frame's points."),
+        click.option("--max-instances", default=defaults.max_instances, type=click.IntRange(min=0),
+                     help="Most instances kept per object (0: no limit). Default: the most of each object in "
+                          "one training frame, as the checkpoint records."),
+        click.option("--icp", is_flag=True, default=defaults.icp, help="Refine each pose with point-to-plane ICP."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
 @click.command("eval")
 @click.option("--checkpoint", type=click.Path(path_type=Path), help="A kpgen train checkpoint.")
 @click.option("--poses", type=click.Path(path_type=Path), help="A BOP results CSV from any method.")
 @click.option("--data", required=True, type=click.Path(path_type=Path), help="Dataset folder.")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
-@click.option("--icp", is_flag=True, help="Refine each pose with point-to-plane ICP.")
-def eval_command(checkpoint, poses, data, out_dir, icp):
+@estimator_options
+def eval_command(checkpoint, poses, data, out_dir, min_score, max_instances, icp):
     """ADD-S / ADD(S) AUC and ADD-0.1d per object, plots, per-frame poses and a BOP CSV."""
     import sys
 
     from tqdm import tqdm
 
     from kpgen.errors import InputError
-    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.io import prepare_output_dir
     from kpgen.model.evaluate import evaluate_checkpoint, evaluate_csv
 
     if (checkpoint is None) == (poses is None):
         raise InputError("give exactly one of --checkpoint and --poses")
     prepare_output_dir(out_dir)
     if checkpoint:
+        options = EstimatorOptions(min_score=min_score, max_instances=max_instances, icp=icp)
         with tqdm(unit="frame", file=sys.stderr) as bar:
-            summary = evaluate_checkpoint(checkpoint, data, out_dir, icp=icp, progress=bar.update)
+            summary = evaluate_checkpoint(checkpoint, data, out_dir, options, progress=bar.update)
     else:
         summary = evaluate_csv(poses, data, out_dir)
     for note in summary.get("notes", []):
@@ -86,14 +119,16 @@ def eval_command(checkpoint, poses, data, out_dir, icp):
 @click.option("--K", "K", required=True, help="Intrinsics fx,fy,cx,cy (pixels).")
 @click.option("--depth-scale", default=1.0, show_default=True, type=float, help="Millimetres per depth unit.")
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
-def predict_command(checkpoint, rgb_path, depth_path, K, depth_scale, out_dir):
+@estimator_options
+def predict_command(checkpoint, rgb_path, depth_path, K, depth_scale, out_dir, min_score, max_instances, icp):
     """Poses of one RGB-D frame as JSON, and an overlay PNG of outlines and keypoints."""
-    from kpgen.keypoint_io import prepare_output_dir
+    from kpgen.io import prepare_output_dir
     from kpgen.model.predict import parse_K, predict
 
     camera = parse_K(K)
     prepare_output_dir(out_dir)
-    poses = predict(checkpoint, rgb_path, depth_path, camera, out_dir, depth_scale)
+    options = EstimatorOptions(min_score=min_score, max_instances=max_instances, icp=icp)
+    poses = predict(checkpoint, rgb_path, depth_path, camera, out_dir, depth_scale, options)
     click.echo(f"{out_dir}: {len(poses)} objects found" + "".join(
         f"\n  {p['name']}: t = ({p['t'][0]:.3f}, {p['t'][1]:.3f}, {p['t'][2]:.3f}) m, score {p['score']:.2f}"
         for p in poses))

@@ -11,13 +11,18 @@ Presets:
   it runs exactly the same code.
 
 Stage geometry (what the input pipeline must produce, see ``kpgen.model.inputs``) is returned by
-:meth:`FFB6DConfig.fusion_stages` and :meth:`FFB6DConfig.point_counts`.
+:meth:`FFB6DConfig.fusion_stages` and :meth:`FFB6DConfig.point_counts`, both read from the one
+stage table of ``kpgen.datasets.ffb6d_input`` (`FUSIONS`, `point_pyramid`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+
+from kpgen.datasets.ffb6d_input import ENCODER_FUSIONS, FUSIONS, POINT_STAGES, map_size, point_pyramid
+
+from .settings import PRESET_NAMES
 
 
 def _bools(value, n: int, name: str) -> tuple[bool, ...]:
@@ -110,12 +115,12 @@ class FFB6DConfig:
     rgb_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
     rgb_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
-    n_encoder_stages: int = field(default=4, init=False)
-    n_decoder_fusions: int = field(default=3, init=False)
+    n_encoder_stages: int = field(default=ENCODER_FUSIONS, init=False)
+    n_decoder_fusions: int = field(default=len(FUSIONS) - ENCODER_FUSIONS, init=False)
 
     def __post_init__(self):
-        object.__setattr__(self, "fuse_encoder", _bools(self.fuse_encoder, 4, "fuse_encoder"))
-        object.__setattr__(self, "fuse_decoder", _bools(self.fuse_decoder, 3, "fuse_decoder"))
+        object.__setattr__(self, "fuse_encoder", _bools(self.fuse_encoder, self.n_encoder_stages, "fuse_encoder"))
+        object.__setattr__(self, "fuse_decoder", _bools(self.fuse_decoder, self.n_decoder_fusions, "fuse_decoder"))
         for name, n in (("resnet_layers", 4), ("resnet_widths", 4), ("randla_d_out", 4),
                         ("up_channels", 3)):
             if len(getattr(self, name)) != n:
@@ -184,37 +189,22 @@ class FFB6DConfig:
         return self.rgb_out_channels + self.decoder_point_channels[-1]
 
     def point_counts(self, n_points: int | None = None) -> list[int]:
-        """[N_0, ..., N_4]: N_0 = N, N_{i+1} = N_i // sub_sampling."""
-        n = [self.n_points if n_points is None else int(n_points)]
-        for _ in range(4):
-            n.append(n[-1] // self.sub_sampling)
-        return n
+        """[N_0, ..., N_4]: N_0 = N, N_{i+1} = N_i // sub_sampling (`point_pyramid`)."""
+        return point_pyramid(self.n_points if n_points is None else n_points, self.sub_sampling, POINT_STAGES)
 
     def fusion_stages(self, height: int | None = None, width: int | None = None) -> list[dict]:
-        """The seven fusion stages s = 0..6 and the geometry the pipeline must index.
+        """The seven fusion stages s = 0..6 of `FUSIONS` and the geometry the pipeline must index.
 
         Each entry: ``name``; ``stride`` S of the CNN map (H_s = H / S, W_s = W / S);
         ``map_size`` (H_s, W_s); ``point_level`` i, meaning the stage's points are the stage-i
-        points ``xyz[i]`` (N_i of them); ``enabled`` per direction.
-
-        s = 0..3: encoder stages, after ResNet layer1 (S=4), layer2 (S=8), layer3+layer4 (S=8),
-        PSP (S=8); their points are the sub-sampled ones of the stage, levels 1..4.
-        s = 4..6: decoder stages, after up_1 (S=4), up_2 (S=2), the 1x1 convolution (S=2);
-        point levels 3, 2, 1.
+        points ``xyz[i]`` (N_i of them); ``r2p``, ``p2r``: whether that direction is on.
         """
         h, w = self.image_size if height is None else (height, width)
         if h % 8 or w % 8:
             raise ValueError(f"image {h}x{w}: H and W must be multiples of 8")
-        strides = [4, 8, 8, 8, 4, 2, 2]
-        levels = [1, 2, 3, 4, 3, 2, 1]
-        names = ["enc0/layer1", "enc1/layer2", "enc2/layer3+4", "enc3/psp",
-                 "dec0/up_1", "dec1/up_2", "dec2/conv"]
-        flags = list(self.fuse_encoder) + list(self.fuse_decoder)
-        out = []
-        for s in range(7):
-            out.append(dict(
-                name=names[s], stride=strides[s], map_size=(h // strides[s], w // strides[s]),
-                point_level=levels[s],
-                r2p=flags[s] and self.fuse_r2p, p2r=flags[s] and self.fuse_p2r,
-            ))
-        return out
+        flags = self.fuse_encoder + self.fuse_decoder
+        return [dict(name=f.name, stride=f.stride, map_size=map_size(h, w, f.stride), point_level=f.point_level,
+                     r2p=on and self.fuse_r2p, p2r=on and self.fuse_p2r) for f, on in zip(FUSIONS, flags)]
+
+
+PRESETS = {name: getattr(FFB6DConfig, name) for name in PRESET_NAMES}  # name -> the preset's classmethod

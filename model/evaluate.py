@@ -1,10 +1,11 @@
 """`kpgen eval`: score poses on a dataset of shards the way the field does.
 
-Poses come from a checkpoint (the network, voting and fitting, optionally ICP) or from any
-method's BOP results CSV. A frame is named as `kpgen shards export-bop` names it: scene_id
-= shard index, im_id = sample index within the shard. Each ground-truth instance is matched
-to the unused estimate of its object with the nearest translation; an instance without one
-counts as a failure (infinite error).
+Poses come from a checkpoint (`kpgen.model.estimate.PoseEstimator`: the network, voting and
+fitting, optionally ICP; the same as ``kpgen predict``) or from any method's BOP results CSV. A
+frame is named as `kpgen shards export-bop` names it: scene_id = shard index, im_id = sample
+index within the shard. Each ground-truth instance is matched to the unused estimate of its
+object with the nearest translation; an instance without one counts as a failure (infinite
+error).
 
 Written to the output folder: ``table.json`` and ``table.txt`` (per object and overall:
 ADD-S AUC, ADD(S) AUC, ADD-0.1d, accuracy by visible fraction, keypoint error),
@@ -12,23 +13,22 @@ ADD-S AUC, ADD(S) AUC, ADD-0.1d, accuracy by visible fraction, keypoint error),
 ``results.csv`` (BOP format, mm), all at once when the evaluation is done (`staged_outputs`):
 a stopped (SIGINT, SIGTERM) or failed evaluation leaves the folder as it was.
 
-torch, the meshes and the input pipeline are imported where they are used, so that a bad CSV
-is refused before seconds of imports.
+torch, the meshes and the input pipeline are imported where they are used (start-up speed), so
+that a bad CSV is refused before seconds of imports.
 """
 
 import csv
 import json
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
-from kpgen.errors import InputError, Interrupted, signal_of
+from kpgen.errors import InputError, Interrupted
+from kpgen.signals import signal_of
+from kpgen.objects import check_same_library, records_from_json
 from kpgen.datasets.shards import Dataset
 from kpgen.model import metrics
-
-MAX_MODEL_POINTS = 10000
 
 
 def frame_ids(dataset: Dataset) -> list:
@@ -36,127 +36,77 @@ def frame_ids(dataset: Dataset) -> list:
     return [(k, i) for k, shard in enumerate(dataset.manifest["shards"]) for i in range(shard["samples"])]
 
 
-def object_models(objects: list) -> dict:
-    """id -> dict(points (P,3) m model vertices, at most `MAX_MODEL_POINTS`, diameter m,
-    symmetric, name, keypoints (K,3), center (3,))."""
-    from kpgen.mesh import load_model
-
-    models = {}
-    for entry in objects:
-        model = load_model(entry["mesh"], units=entry["units"], name=entry["name"])
-        vertices = model.vertices[:: max(1, len(model.vertices) // MAX_MODEL_POINTS)]
-        models[entry["id"]] = {"points": vertices, "diameter": model.diameter, "symmetric": entry["symmetric"],
-                               "name": entry["name"], "keypoints": np.asarray(entry["keypoints"]),
-                               "center": np.asarray(entry["center"]), "model": model}
-    return models
+def library(dataset: Dataset) -> list:
+    """The dataset's object library as `ObjectRecord` objects."""
+    return records_from_json(dataset.objects, dataset.folder / "manifest.json")
 
 
-def score_frame(frame: tuple, sample, estimates: list, models: dict, true_keypoints=None) -> list:
+def score_frame(frame: tuple, sample, estimates: list, objects: dict, true_keypoints=None) -> list:
     """One record per ground-truth instance of ``sample``: obj_id, add, adds (m, inf when
     missed), symmetric, diameter, visib_fract, and keypoint_error (m) when the estimate
-    carries its votes and ``true_keypoints`` (M,K+1,3) are given."""
+    carries its votes and ``true_keypoints`` (M,K+1,3) are given. ``objects``: id ->
+    `ObjectRecord`."""
     used, records = set(), []
     for m, (obj_id, pose, visib) in enumerate(zip(sample.obj_id, sample.pose, sample.visib_fract)):
         obj_id = int(obj_id)
-        info = models[obj_id]
+        info = objects[obj_id]
         R_gt, t_gt = pose[:, :3].astype(np.float64), pose[:, 3].astype(np.float64)
         candidates = [i for i, e in enumerate(estimates) if e["obj_id"] == obj_id and i not in used]
-        record = {"scene_id": frame[0], "im_id": frame[1], "obj_id": obj_id, "symmetric": info["symmetric"],
-                  "diameter": info["diameter"], "visib_fract": float(visib), "add": math.inf, "adds": math.inf}
+        record = {"scene_id": frame[0], "im_id": frame[1], "obj_id": obj_id, "symmetric": info.symmetric,
+                  "diameter": info.diameter, "visib_fract": float(visib), "add": math.inf, "adds": math.inf}
         if candidates:
             best = min(candidates, key=lambda i: np.linalg.norm(estimates[i]["t"] - t_gt))
             used.add(best)
             e = estimates[best]
-            record["add"] = metrics.add(e["R"], e["t"], R_gt, t_gt, info["points"])
-            record["adds"] = metrics.adds(e["R"], e["t"], R_gt, t_gt, info["points"])
+            points = info.model_points()
+            record["add"] = metrics.add(e["R"], e["t"], R_gt, t_gt, points)
+            record["adds"] = metrics.adds(e["R"], e["t"], R_gt, t_gt, points)
             if true_keypoints is not None and e.get("voted") is not None:
                 record["keypoint_error"] = metrics.keypoint_error(e["voted"], true_keypoints[m])
         records.append(record)
     return records
 
 
-def keypoint_table(models: dict) -> dict:
-    """id -> (model keypoints (K,3), model centre (3,)), what `estimate_poses` fits to."""
-    return {i: (m["keypoints"], m["center"]) for i, m in models.items()}
+def true_keypoints(sample, objects: dict) -> np.ndarray:
+    """(M,K+1,3) float32 m camera frame: each instance's keypoints, then its centre."""
+    pose = np.asarray(sample.pose, dtype=np.float64).reshape(-1, 3, 4)
+    local = [np.vstack([objects[int(o)].keypoints, objects[int(o)].center]) for o in sample.obj_id]
+    if not local:
+        return np.zeros((0, 0, 3), np.float32)
+    return (np.einsum("mij,mkj->mki", pose[:, :, :3], np.stack(local)) + pose[:, None, :, 3]).astype(np.float32)
 
 
-def network_estimates(checkpoint, dataset: Dataset, models: dict, icp: bool = False, device=None,
-                      progress=None):
-    """Yield (frame, sample, estimates as dicts, true keypoints (M,K+1,3), seconds) per sample
-    of ``dataset``; ``models`` from `object_models`."""
-    import torch
+def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, options=None, progress=None, device=None) -> dict:
+    """Score a checkpoint on a dataset; writes the report into ``out_dir``; the summary.
+    ``options``: a `kpgen.model.estimate.EstimatorOptions` (its defaults when None)."""
+    from kpgen.datasets.ffb6d_input import depth_from_mm, read_sample, shard_of
+    from kpgen.model.estimate import EstimatorOptions, PoseEstimator
 
-    from kpgen.datasets.ffb6d_input import FFB6DDataset, collate, read_sample
-    from kpgen.model.checkpoint import load_checkpoint
-    from kpgen.model.estimate import estimate_poses
-    from kpgen.model.inputs import FFB6DInputs, pipeline_config
-    from kpgen.model.train import network_from_checkpoint
-
-    ck = load_checkpoint(checkpoint)
-    check_library(ck["objects"], dataset.objects, checkpoint)
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    net, config = network_from_checkpoint(ck, checkpoint)
-    net = net.to(device).eval()
-    inputs = FFB6DDataset([dataset.folder], pipeline_config(config), augment=None, seed=0)
-    table = keypoint_table(models)
-    refine = _icp(models) if icp else None
-    for index, frame in enumerate(frame_ids(dataset)):
-        start = time.perf_counter()
-        item = inputs[index]
-        batch = collate([item])
-        with torch.no_grad():
-            out = net(FFB6DInputs.from_batch(batch).to(device))
-        estimates = estimate_poses(item["points"][:, :3], out["seg"][0].cpu(), out["center_offset"][0].cpu(),
-                                   out["keypoint_offset"][0].cpu(), table, min_points=min_instance_points(config),
-                                   refine=refine)
-        seconds = time.perf_counter() - start
-        truth = np.concatenate([item["keypoints_cam"], item["center_cam"][:, None]], axis=1)
-        if progress:
-            progress(1)
-        yield frame, read_sample(dataset, index), [_as_dict(e) for e in estimates], truth, seconds
-
-
-def min_instance_points(config) -> int:
-    """Fewest points that make an instance: 30 of FFB6D's 12288, in proportion for fewer."""
-    return max(8, round(30 * config.n_points / 12288))
+    dataset = Dataset(dataset_dir)
+    estimator = PoseEstimator.from_checkpoint(checkpoint, options or EstimatorOptions(), device)
+    check_same_library(library(dataset), estimator.records, "checkpoint", checkpoint)
+    frames, records = [], []
+    try:
+        for index, frame in enumerate(frame_ids(dataset)):
+            sample = read_sample(dataset, index, skip=("depth",))  # the sensor depth is no input
+            source = "{} sample {}".format(*shard_of(dataset, index))
+            start = time.perf_counter()
+            estimates = estimator.estimate(sample.rgb, depth_from_mm(sample.depth_filled), sample.K, source)
+            seconds = time.perf_counter() - start
+            estimates = [_as_dict(e) for e in estimates]
+            records += score_frame(frame, sample, estimates, estimator.objects,
+                                   true_keypoints(sample, estimator.objects))
+            frames.append({"scene_id": frame[0], "im_id": frame[1], "time": seconds,
+                           "estimates": estimates, "gt": _gt(sample)})
+            if progress:
+                progress(1)
+    except KeyboardInterrupt as stop:
+        raise _stopped(stop, len(frames), len(dataset), out_dir) from None
+    return write_report(records, frames, estimator.objects, out_dir)
 
 
 def _as_dict(e) -> dict:
     return {"obj_id": e.obj_id, "R": e.R, "t": e.t, "score": e.score, "voted": e.voted}
-
-
-def _icp(models: dict):
-    from kpgen.model.refine import refine_icp
-
-    def refine(obj_id, observed, R, t):
-        return refine_icp(models[obj_id]["points"], None, observed, R, t)
-
-    return refine
-
-
-def check_library(trained: list, data: list, checkpoint):
-    theirs = {(o["id"], o["mesh_sha256"]) for o in data}
-    ours = {(o["id"], o["mesh_sha256"]) for o in trained}
-    if not theirs <= ours:
-        missing = sorted(i for i, _ in theirs - ours)
-        raise InputError(f"checkpoint was trained for another object library (objects {missing} of the data "
-                         f"are unknown to it or have other meshes)", checkpoint)
-
-
-def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, icp: bool = False, progress=None) -> dict:
-    """Score a checkpoint on a dataset; writes the report into ``out_dir``; the summary."""
-    dataset = Dataset(dataset_dir)
-    frames, records = [], []
-    try:
-        models = object_models(dataset.objects)
-        for frame, sample, estimates, truth, seconds in network_estimates(checkpoint, dataset, models, icp,
-                                                                          progress=progress):
-            records += score_frame(frame, sample, estimates, models, truth)
-            frames.append({"scene_id": frame[0], "im_id": frame[1], "time": seconds,
-                           "estimates": estimates, "gt": _gt(sample)})
-    except KeyboardInterrupt as stop:
-        raise _stopped(stop, len(frames), len(dataset), out_dir) from None
-    return write_report(records, frames, models, out_dir)
 
 
 def _stopped(stop: KeyboardInterrupt, done: int, total: int, out_dir) -> Interrupted:
@@ -176,18 +126,18 @@ def evaluate_csv(csv_path, dataset_dir, out_dir) -> dict:
     for row in rows:
         by_frame.setdefault((row["scene_id"], row["im_id"]), []).append(row)
     try:
-        models = object_models(dataset.objects)
+        objects = {r.id: r for r in library(dataset)}
         for index, frame in enumerate(frame_ids(dataset)):
             sample = read_sample(dataset, index)
             estimates = [{**{k: v for k, v in r.items() if k != "line"}, "voted": None}
                          for r in by_frame.pop(frame, [])]
-            records += score_frame(frame, sample, estimates, models)
+            records += score_frame(frame, sample, estimates, objects)
             frames.append({"scene_id": frame[0], "im_id": frame[1],
                            "time": max((r["time"] for r in estimates), default=-1.0),
                            "estimates": estimates, "gt": _gt(sample)})
     except KeyboardInterrupt as stop:
         raise _stopped(stop, len(frames), len(dataset), out_dir) from None
-    summary = write_report(records, frames, models, out_dir)
+    summary = write_report(records, frames, objects, out_dir)
     if by_frame:
         summary["notes"] = [f"{len(by_frame)} frames of the CSV are not in the dataset (first: {min(by_frame)})"]
     return summary
@@ -226,8 +176,9 @@ def _gt(sample) -> list:
             for o, p, v in zip(sample.obj_id, sample.pose, sample.visib_fract)]
 
 
-def write_report(records: list, frames: list, models: dict, out_dir) -> dict:
-    """table.json, table.txt, accuracy_threshold.png, poses.json, results.csv; the summary."""
+def write_report(records: list, frames: list, objects: dict, out_dir) -> dict:
+    """table.json, table.txt, accuracy_threshold.png, poses.json, results.csv; the summary.
+    ``objects``: id -> `ObjectRecord`."""
     if not records:
         raise InputError("the dataset holds no object instances to score")
     from kpgen.model.checkpoint import staged_outputs
@@ -238,7 +189,7 @@ def write_report(records: list, frames: list, models: dict, out_dir) -> dict:
     visibility = metrics.accuracy_by_visibility(adds, [r["visib_fract"] for r in records])
     keypoint_errors = [r["keypoint_error"] for r in records if "keypoint_error" in r]
     summary = {
-        "objects": {models[o]["name"]: row for o, row in table["objects"].items()},
+        "objects": {objects[o].name: row for o, row in table["objects"].items()},
         "all": table["all"], "mean": table["mean"],
         "adds_2cm_by_visib_fract": {f"{a:.1f}-{b:.1f}": {"accuracy": _finite(acc), "instances": int(n)}
                                     for a, b, acc, n in zip(visibility["edges"][:-1], visibility["edges"][1:],

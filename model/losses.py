@@ -1,22 +1,12 @@
 """FFB6D's training losses: focal loss on segmentation, L1 on keypoint and centre offsets."""
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
-
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of the three terms (FFB6D: 2 / 1 / 1) and the focal loss' gamma."""
-
-    segmentation: float = 2.0
-    keypoints: float = 1.0
-    center: float = 1.0
-    gamma: float = 2.0
+from kpgen.model.settings import LossWeights
 
 
-def focal_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
+def focal_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float = LossWeights.gamma) -> torch.Tensor:
     """Mean focal loss (Lin et al. 2017) of (B,C,N) logits against (B,N) int64 labels."""
     log_p = F.log_softmax(logits.float(), dim=1)
     log_pt = log_p.gather(1, labels.unsqueeze(1)).squeeze(1)

@@ -1,24 +1,31 @@
 """`kpgen predict`: poses of the library's objects in one RGB-D image, and an overlay picture.
 
+The frame goes through the same `kpgen.model.estimate.PoseEstimator` as ``kpgen eval``, and
+its depth is prepared as ``kpgen shards from-bop`` stores a frame (whole millimetres, holes
+filled by IP-Basic and kept on the shards' 1 mm grid), so that a frame gives the same poses
+here as in an evaluation of a dataset imported from it. Everything comes from the checkpoint
+(weights, object records with their model points): no mesh file is read.
+
 poses.json and overlay.png appear together or not at all (`staged_outputs`)."""
 
 import json
 
 import cv2
 import numpy as np
-import torch
 
 from kpgen.errors import InputError
 from kpgen.geometry import intrinsics, project, to_homogeneous
+from kpgen.datasets.ffb6d_input import depth_from_mm
 from kpgen.datasets.holefill import fill_depth
-from kpgen.datasets.shards import Sample, depth_to_mm
+from kpgen.datasets.shards import MAX_DEPTH_MM, depth_to_mm, mm_to_depth
 from kpgen.model.checkpoint import staged_outputs
-from kpgen.model.estimate import estimate_poses
+from kpgen.model.estimate import EstimatorOptions, PoseEstimator
 
 
 def read_rgbd(rgb_path, depth_path, depth_scale: float):
-    """(rgb (H,W,3) uint8, depth (H,W) float32 m) with clear errors for wrong files.
-    ``depth_scale``: millimetres per unit of the depth image."""
+    """(rgb (H,W,3) uint8, depth (H,W) uint16 mm) with clear errors for wrong files.
+    ``depth_scale``: millimetres per unit of the depth image; the depth is rounded to whole
+    millimetres and clipped, as ``kpgen shards from-bop`` reads a BOP depth image."""
     if not (np.isfinite(depth_scale) and depth_scale > 0):
         raise InputError(f"--depth-scale must be a positive number of millimetres per depth unit, "
                          f"got {depth_scale}")
@@ -41,10 +48,18 @@ def read_rgbd(rgb_path, depth_path, depth_scale: float):
     if rgb.shape[0] % 8 or rgb.shape[1] % 8:
         raise InputError(f"image size {rgb.shape[1]}x{rgb.shape[0]} must be a multiple of 8 (crop or pad it)",
                          rgb_path)
-    depth = raw.astype(np.float32) * np.float32(depth_scale / 1000.0)
-    if not (depth > 0).any():
+    depth = raw if depth_scale == 1.0 else np.clip(np.rint(raw * float(depth_scale)), 0, MAX_DEPTH_MM).astype(
+        np.uint16)
+    if not depth.any():
         raise InputError("depth image has no valid pixels", depth_path)
     return cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB), depth
+
+
+def filled_depth(depth_mm: np.ndarray) -> np.ndarray:
+    """(H,W) float32 m: the hole-filled depth of a (H,W) uint16 mm sensor depth as the network
+    reads it from a dataset: IP-Basic (`fill_depth`, in metres) stored in whole millimetres, as
+    ``kpgen shards from-bop`` stores it, then read as the input pipeline reads it."""
+    return depth_from_mm(depth_to_mm(fill_depth(mm_to_depth(depth_mm))))
 
 
 def parse_K(text: str) -> np.ndarray:
@@ -61,40 +76,16 @@ def parse_K(text: str) -> np.ndarray:
     return intrinsics(fx, fy, cx, cy)
 
 
-def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scale: float = 1.0,
-            renderer=None) -> list:
+def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scale: float,
+            options: EstimatorOptions = EstimatorOptions()) -> list:
     """Estimate the poses in one frame; writes poses.json and overlay.png; the poses as dicts."""
-    from kpgen.datasets.ffb6d_input import build_inputs, collate
-    from kpgen.model.checkpoint import load_checkpoint
-    from kpgen.model.evaluate import keypoint_table, min_instance_points, object_models
-    from kpgen.model.inputs import FFB6DInputs, pipeline_config
-    from kpgen.model.train import network_from_checkpoint
-
-    ck = load_checkpoint(checkpoint)
+    estimator = PoseEstimator.from_checkpoint(checkpoint, options)
     rgb, depth = read_rgbd(rgb_path, depth_path, depth_scale)
-    try:
-        models = object_models(ck["objects"])
-    except InputError as error:
-        raise InputError(f"cannot load the object library it was trained for: {error}", checkpoint) from None
-    net, config = network_from_checkpoint(ck, checkpoint)
-    net.eval()
-    filled = fill_depth(depth)
-    empty = np.zeros(0)
-    sample = Sample(rgb=rgb, depth=depth_to_mm(depth), depth_filled=depth_to_mm(filled),
-                    instance=np.zeros(depth.shape, np.uint8), K=K.astype(np.float32),
-                    obj_id=empty.astype(np.int16), pose=np.zeros((0, 3, 4), np.float32),
-                    visib_fract=empty.astype(np.float32), bbox_visib=np.zeros((0, 4), np.int32))
-    try:
-        item = build_inputs(sample, ck["objects"], pipeline_config(config), rng=0, name=str(depth_path))
-    except ValueError as error:
-        raise InputError(str(error), depth_path) from None
-    with torch.no_grad():
-        out = net(FFB6DInputs.from_batch(collate([item])))
-    estimates = estimate_poses(item["points"][:, :3], out["seg"][0], out["center_offset"][0],
-                               out["keypoint_offset"][0], keypoint_table(models), min_points=min_instance_points(config))
-    poses = [{"obj_id": e.obj_id, "name": models[e.obj_id]["name"], "R": e.R.tolist(), "t": e.t.tolist(),
+    estimates = estimator.estimate(rgb, filled_depth(depth), K, depth_path)
+    objects = estimator.objects
+    poses = [{"obj_id": e.obj_id, "name": objects[e.obj_id].name, "R": e.R.tolist(), "t": e.t.tolist(),
               "score": e.score} for e in estimates]
-    picture = overlay(rgb, K, estimates, models, renderer)
+    picture = overlay(rgb, K, estimates, objects)
     with staged_outputs(out_dir, "predictions") as stage:
         (stage / "poses.json").write_text(json.dumps(poses, indent=1) + "\n")
         if not cv2.imwrite(str(stage / "overlay.png"), picture[..., ::-1]):
@@ -102,24 +93,23 @@ def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scal
     return poses
 
 
-def overlay(rgb: np.ndarray, K: np.ndarray, estimates, models: dict, renderer=None) -> np.ndarray:
-    """(H,W,3) RGB: each estimate's outline (the model rendered at its pose) and keypoints."""
-    from kpgen.render.renderer import shared_renderer
-
-    renderer = renderer or shared_renderer()
+def overlay(rgb: np.ndarray, K: np.ndarray, estimates, objects: dict) -> np.ndarray:
+    """(H,W,3) RGB: each estimate's outline (the convex hull of its model points projected at its
+    pose), keypoints and name; ``objects``: id -> `ObjectRecord` with model points."""
     image = np.ascontiguousarray(rgb.copy())
-    h, w = rgb.shape[:2]
     for k, e in enumerate(estimates):
         color = tuple(int(c) for c in cv2.cvtColor(np.uint8([[[k * 47 % 180, 220, 255]]]), cv2.COLOR_HSV2RGB)[0, 0])
+        record = objects[e.obj_id]
         pose = to_homogeneous(e.R, e.t)
-        ids, _ = renderer.render_masks([(models[e.obj_id]["model"], pose)], K, w, h)
-        contours, _ = cv2.findContours((ids > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(image, contours, -1, color, 2, cv2.LINE_AA)
-        uv, _ = project(K, pose, models[e.obj_id]["keypoints"])
-        for u, v in uv:
+        uv, z = project(K, pose, record.model_points())
+        front = np.clip(uv[(z > 0) & np.isfinite(uv).all(1)], -1e5, 1e5)  # int32 for OpenCV
+        if len(front) >= 3:
+            hull = cv2.convexHull(np.round(front).astype(np.int32))
+            cv2.polylines(image, [hull], True, color, 2, cv2.LINE_AA)
+            x, y, _, _ = cv2.boundingRect(hull)
+            cv2.putText(image, record.name, (x, max(12, y - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1,
+                        cv2.LINE_AA)
+        keypoints, _ = project(K, pose, record.keypoints)
+        for u, v in keypoints[np.isfinite(keypoints).all(1)]:
             cv2.circle(image, (int(round(u)), int(round(v))), 3, color, -1, cv2.LINE_AA)
-        if contours:
-            x, y, _, _ = cv2.boundingRect(np.vstack(contours))
-            cv2.putText(image, models[e.obj_id]["name"], (x, max(12, y - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        color, 1, cv2.LINE_AA)
     return image

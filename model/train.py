@@ -19,54 +19,32 @@ import math
 import os
 import sys
 import time
+import tomllib
+import warnings
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
+from tqdm import tqdm
 
-from kpgen.errors import InputError, Interrupted, KpgenError, signal_of
+from kpgen.errors import InputError, Interrupted, KpgenError
+from kpgen.signals import signal_of
+from kpgen.objects import check_same_library, records_from_json
+from kpgen.datasets.augment import AugmentConfig
 from kpgen.datasets.ffb6d_input import FFB6DDataset, collate, describe_bad
 from kpgen.datasets.shards import read_manifest
 from kpgen.model.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state, signals_held
-from kpgen.model.config import FFB6DConfig
+from kpgen.model.config import PRESETS, FFB6DConfig
+from kpgen.model.ffb6d import FFB6D
 from kpgen.model.inputs import FFB6DInputs, pipeline_config
-from kpgen.model.losses import LossWeights, ffb6d_loss
-
-PRESETS = {"ycb": FFB6DConfig.ycb, "linemod": FFB6DConfig.linemod, "tiny": FFB6DConfig.tiny}
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything `kpgen train` can be told (``--config train.toml`` keys), with defaults."""
-
-    preset: str = "tiny"
-    epochs: int = 10
-    max_steps: int = 0  # > 0: stop after this many steps whatever the epochs
-    batch_size: int = 4
-    workers: int = 2
-    lr_min: float = 1e-5
-    lr_max: float = 1e-3
-    cycle_steps: int = 2000  # steps from lr_min up to lr_max (and as many back)
-    weight_segmentation: float = 2.0
-    weight_keypoints: float = 1.0
-    weight_center: float = 1.0
-    checkpoint_every: int = 500
-    validate_every: int = 500
-    n_points: int = 0  # 0: the preset's
-    augment: bool = True
-    seed: int = 0
-    amp: bool = True  # mixed precision, CUDA only
-    skip_bad: bool = False  # skip unreadable or unusable samples (and name them at the end)
-
-    def loss_weights(self) -> LossWeights:
-        return LossWeights(self.weight_segmentation, self.weight_keypoints, self.weight_center)
+from kpgen.model.losses import ffb6d_loss
+from kpgen.model.resnet import load_backbone
+from kpgen.model.settings import TrainConfig
 
 
 def read_train_config(path) -> TrainConfig:
-    import tomllib
-
     if path is None:
         return TrainConfig()
     try:
@@ -84,22 +62,26 @@ def read_train_config(path) -> TrainConfig:
     return config
 
 
+def config_text(config: TrainConfig = TrainConfig()) -> str:
+    """``config`` as a ``[train]`` TOML table that `read_train_config` reads back."""
+    return "[train]\n" + "".join(f"{f.name} = {json.dumps(getattr(config, f.name))}\n" for f in fields(config))
+
+
 def library_of(folders) -> list:
-    """The object library shared by ``folders``; `InputError` when they disagree."""
-    libraries = [(f, read_manifest(f)["objects"]) for f in folders]
-    ids = [[(o["id"], o["mesh_sha256"]) for o in objects] for _, objects in libraries]
-    for (folder, _), other in zip(libraries[1:], ids[1:]):
-        if other != ids[0]:
-            raise InputError("dataset has another object library than the first --data", folder)
+    """The object library (`ObjectRecord` objects) shared by ``folders``; `InputError` naming
+    the first dataset whose library differs from the first one's."""
+    libraries = [(f, records_from_json(read_manifest(f)["objects"], Path(f) / "manifest.json")) for f in folders]
+    for folder, records in libraries[1:]:
+        check_same_library(libraries[0][1], records, "dataset", folder)
     return libraries[0][1]
 
 
-def network_config(config: TrainConfig, objects: list) -> FFB6DConfig:
+def network_config(config: TrainConfig, records: list) -> FFB6DConfig:
     """The preset sized for this library: classes = largest object id + 1 (0 = background)."""
-    keypoints = {len(o["keypoints"]) for o in objects}
+    keypoints = {len(r.keypoints) for r in records}
     if len(keypoints) != 1:
         raise InputError("the objects of the library have different numbers of keypoints")
-    overrides = {"n_classes": max(o["id"] for o in objects) + 1, "n_keypoints": keypoints.pop()}
+    overrides = {"n_classes": max(r.id for r in records) + 1, "n_keypoints": keypoints.pop()}
     if config.n_points:
         overrides["n_points"] = config.n_points
     return PRESETS[config.preset](**overrides)
@@ -171,127 +153,167 @@ def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool 
     With ``resume`` the run continues from ``out_dir/last.pt`` exactly where it stopped.
     SIGINT or SIGTERM (a KeyboardInterrupt) saves ``last.pt`` and raises `Interrupted`.
     """
-    from kpgen.model.ffb6d import FFB6D
-    from kpgen.model.resnet import load_backbone
+    return Trainer(data, val, out_dir, config, resume, backbone_weights, progress).run()
 
-    ctx = start_context()
-    out_dir = Path(out_dir)
-    objects = library_of([*data, val])
-    net_config = network_config(config, objects)
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    model = FFB6D(net_config).to(ctx.device)
-    if backbone_weights:
-        try:
-            load_backbone(model, backbone_weights)
-        except (ValueError, OSError) as error:
-            raise InputError(str(error)) from None
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr_max)
-    scheduler = torch.optim.lr_scheduler.CyclicLR(
-        optimizer, base_lr=config.lr_min, max_lr=config.lr_max, step_size_up=config.cycle_steps,
-        mode="triangular", cycle_momentum=False)
-    amp = config.amp and ctx.device.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    state = {"step": 0, "epoch": 0, "best_val": math.inf}
-    if resume:
-        ck = load_checkpoint(out_dir / "last.pt")
-        check_compatible(ck, net_config, objects, out_dir / "last.pt")
-        model.load_state_dict(ck["model"])
-        optimizer.load_state_dict(ck["optimizer"])
-        scheduler.load_state_dict(ck["scheduler"])
-        scaler.load_state_dict(ck["scaler"])
+
+class Trainer:
+    """One training run (module docstring): the network, optimiser, data and the loop.
+
+    A checkpoint holds, besides every state a resumed run needs, the object records with
+    their model points (so that ``kpgen eval`` and ``kpgen predict`` need no mesh file) and
+    ``most_instances``, obj_id -> the most instances of that object in one training sample
+    (what `kpgen.model.estimate.PoseEstimator` keeps at most).
+    """
+
+    def __init__(self, data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool = False,
+                 backbone_weights=None, progress: bool = True):
+        self.ctx = start_context()
+        self.config, self.out_dir, self.progress = config, Path(out_dir), progress
+        self.records = library_of([*data, val])
+        self.net_config = network_config(config, self.records)
+        # what the checkpoints carry of the library: loads each mesh once, here, so a missing one fails now
+        self.objects = [r.with_points().to_json() for r in self.records] if self.ctx.main else []
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed)
+        self.model = self._network(backbone_weights)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr_max)
+        self.scheduler = torch.optim.lr_scheduler.CyclicLR(
+            self.optimizer, base_lr=config.lr_min, max_lr=config.lr_max, step_size_up=config.cycle_steps,
+            mode="triangular", cycle_momentum=False)
+        self.amp = config.amp and self.ctx.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
+        self.state = {"step": 0, "epoch": 0, "best_val": math.inf}
+        if resume:
+            self._restore(self.out_dir / "last.pt")
+        if self.ctx.world > 1:
+            self.model = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.ctx.device.index] if self.ctx.device.type == "cuda" else None)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.train_set, self.val_set = self._datasets(data, val)
+        self.most_instances = self.train_set.most_instances() if self.ctx.main else {}
+        self.skipped, self.figures, self.weights = {}, {}, config.loss_weights()
+        self.steps_per_epoch = math.ceil(len(epoch_order(len(self.train_set), 0, 0, self.ctx)) / config.batch_size)
+        self.total_steps = config.max_steps or config.epochs * self.steps_per_epoch
+
+    def _network(self, backbone_weights) -> FFB6D:
+        model = FFB6D(self.net_config).to(self.ctx.device)
+        if backbone_weights:
+            try:
+                load_backbone(model, backbone_weights)
+            except (ValueError, OSError) as error:
+                raise InputError(str(error)) from None
+        return model
+
+    def _restore(self, path: Path):
+        """Every state of the checkpoint at ``path``, checked to be this run's."""
+        ck = load_checkpoint(path)
+        check_compatible(ck, self.net_config, self.records, path)
+        self.model.load_state_dict(ck["model"])
+        self.optimizer.load_state_dict(ck["optimizer"])
+        self.scheduler.load_state_dict(ck["scheduler"])
+        self.scaler.load_state_dict(ck["scaler"])
         set_rng_state(ck["rng"])
-        state = {k: ck[k] for k in state}
-    if ctx.world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    train_set = FFB6DDataset(list(data), pipeline_config(net_config),
-                             augment=_augment() if config.augment else None, seed=config.seed)
-    val_set = FFB6DDataset([val], pipeline_config(net_config), augment=None, seed=config.seed)
-    train_set.on_error = val_set.on_error = "return"  # bad samples come back as BadItem, see _good
-    skipped = {}
-    log = MetricLog(out_dir, ctx.main)
-    weights = config.loss_weights()
-    steps_per_epoch = math.ceil(len(epoch_order(len(train_set), 0, 0, ctx)) / config.batch_size)
-    total_steps = config.max_steps or config.epochs * steps_per_epoch
+        self.state = {k: ck[k] for k in self.state}
 
-    def checkpoint(name, rng=None):
-        if not ctx.main:
+    def _datasets(self, data, val) -> tuple:
+        """(training, validation) `FFB6DDataset`; bad samples come back as `BadItem` (see `_good`)."""
+        inputs, seed = pipeline_config(self.net_config), self.config.seed
+        train_set = FFB6DDataset(list(data), inputs, augment=AugmentConfig() if self.config.augment else None,
+                                 seed=seed)
+        val_set = FFB6DDataset([val], inputs, augment=None, seed=seed)
+        train_set.on_error = val_set.on_error = "return"
+        return train_set, val_set
+
+    def run(self) -> dict:
+        """Train to the last step; the figures `train` returns."""
+        self.log = MetricLog(self.out_dir, self.ctx.main)
+        self.boundary_rng = rng_state()  # every random state as of the last finished step
+        bar = tqdm(total=self.total_steps, initial=self.state["step"], unit="step",
+                   disable=not (self.progress and self.ctx.main), file=sys.stderr)
+        try:
+            while self.state["step"] < self.total_steps:
+                self._epoch(bar)
+        except KeyboardInterrupt as stop:
+            with signals_held(deliver=False):  # a second Ctrl-C must not cut the save short
+                self.save("last.pt", rng=self.boundary_rng)
+            raise Interrupted(f"training stopped at step {self.state['step']}; saved {self.out_dir / 'last.pt'}; "
+                              f"kpgen train --resume continues", signal_of(stop)) from None
+        finally:
+            bar.close()
+            self.log.close()
+            if self.ctx.world > 1 and dist.is_initialized():
+                dist.destroy_process_group()
+        return {"step": self.state["step"], **self.figures, "model": _unwrap(self.model), "skipped": self.skipped}
+
+    def _epoch(self, bar):
+        """The rest of this epoch (all of it unless a resumed run stopped within it); the epoch
+        count moves on once the epoch is through before the last step."""
+        epoch = self.state["epoch"]
+        self.train_set.set_epoch(epoch)
+        order = epoch_order(len(self.train_set), self.config.seed, epoch, self.ctx)
+        done_in_epoch = self.state["step"] - epoch * self.steps_per_epoch
+        self.model.train()
+        for batch in _loader(self.train_set, order[done_in_epoch * self.config.batch_size:], self.config,
+                             self.ctx.device):
+            self._step(_good(batch, self.config.skip_bad, self.skipped))
+            bar.update(1)
+            if self.figures:
+                bar.set_postfix(loss=f"{self.figures['total']:.4f}")
+            self._validate_and_save()
+            if self.state["step"] >= self.total_steps:
+                return
+        self.state["epoch"] += 1
+
+    def _step(self, batch: dict):
+        """One step on the good samples of a batch (an empty ``batch``: no update, the step passes)."""
+        # A step changes the network from its forward pass on (batch-norm statistics):
+        # it runs whole, with its step count, or not at all.
+        with signals_held():
+            try:
+                self.figures = backward_step(self.model, batch, self.optimizer, self.scaler, self.weights, self.ctx,
+                                             self.amp) if batch else {}
+            except NonFiniteLoss:
+                raise NonFiniteLoss(f"the training loss is not finite at step {self.state['step'] + 1} (lower "
+                                    f"lr_max?); stopped, {self.out_dir / 'last.pt'} holds the last good state "
+                                    f"(step {_saved_step(self.out_dir)})") from None
+            if batch:
+                apply_step(self.optimizer, self.scheduler, self.scaler)
+            else:  # every sample of the batch was skipped: the step passes without an update
+                _step_scheduler_only(self.scheduler)
+            self.state["step"] += 1
+            self.boundary_rng = rng_state()
+            if self.figures:  # logged with its step, so metrics.jsonl matches what last.pt holds
+                self.log.write({"step": self.state["step"], "split": "train", "lr": self.scheduler.get_last_lr()[0],
+                                **self.figures})
+
+    def _validate_and_save(self):
+        step, config = self.state["step"], self.config
+        if step % config.validate_every == 0 or step == self.total_steps:
+            val_loss = validate(self.model, self.val_set, config, self.weights, self.ctx, self.amp, self.skipped)
+            self.log.write({"step": step, "split": "val", **val_loss})
+            if val_loss["total"] < self.state["best_val"]:
+                with signals_held():  # best_val and best.pt change together
+                    self.state["best_val"] = val_loss["total"]
+                    self.save("best.pt")
+        if step % config.checkpoint_every == 0 or step == self.total_steps:
+            self.save("last.pt")
+
+    def save(self, name: str, rng=None):
+        """Checkpoint ``out_dir/name`` (on the main rank): every state as of now, ``rng`` for the
+        random states when given. A failed best.pt says which step last.pt holds."""
+        if not self.ctx.main:
             return
         try:
-            save_checkpoint(out_dir / name, model=_unwrap(model).state_dict(), optimizer=optimizer.state_dict(),
-                            scheduler=scheduler.state_dict(), scaler=scaler.state_dict(),
-                            rng=rng or rng_state(), network=asdict(net_config), train=asdict(config),
-                            objects=objects, **state)
+            save_checkpoint(self.out_dir / name, model=_unwrap(self.model).state_dict(),
+                            optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
+                            scaler=self.scaler.state_dict(), rng=rng or rng_state(), network=asdict(self.net_config),
+                            train=asdict(self.config), objects=self.objects, most_instances=self.most_instances,
+                            **self.state)
         except InputError as error:
             if name == "last.pt":
                 raise
-            raise InputError(f"{error.problem}; {out_dir / 'last.pt'} holds step {_saved_step(out_dir)}",
+            raise InputError(f"{error.problem}; {self.out_dir / 'last.pt'} holds step {_saved_step(self.out_dir)}",
                              error.path) from None
-
-    boundary_rng = rng_state()  # every random state as of the last finished step
-
-    from tqdm import tqdm
-
-    bar = tqdm(total=total_steps, initial=state["step"], unit="step", disable=not (progress and ctx.main),
-               file=sys.stderr)
-    figures = {}
-    try:
-        while state["step"] < total_steps:
-            epoch = state["epoch"]
-            train_set.set_epoch(epoch)
-            order = epoch_order(len(train_set), config.seed, epoch, ctx)
-            done_in_epoch = state["step"] - epoch * steps_per_epoch
-            loader = _loader(train_set, order[done_in_epoch * config.batch_size:], config, ctx.device)
-            model.train()
-            for batch in loader:
-                batch = _good(batch, config.skip_bad, skipped)
-                # A step changes the network from its forward pass on (batch-norm statistics):
-                # it runs whole, with its step count, or not at all.
-                with signals_held():
-                    try:
-                        figures = backward_step(model, batch, optimizer, scaler, weights, ctx, amp) if batch else {}
-                    except NonFiniteLoss:
-                        raise NonFiniteLoss(f"the training loss is not finite at step {state['step'] + 1} (lower "
-                                            f"lr_max?); stopped, {out_dir / 'last.pt'} holds the last good state "
-                                            f"(step {_saved_step(out_dir)})") from None
-                    if batch:
-                        apply_step(optimizer, scheduler, scaler)
-                    else:  # every sample of the batch was skipped: the step passes without an update
-                        _step_scheduler_only(scheduler)
-                    state["step"] += 1
-                    boundary_rng = rng_state()
-                    if figures:  # logged with its step, so metrics.jsonl matches what last.pt holds
-                        log.write({"step": state["step"], "split": "train", "lr": scheduler.get_last_lr()[0],
-                                   **figures})
-                bar.update(1)
-                if figures:
-                    bar.set_postfix(loss=f"{figures['total']:.4f}")
-                if state["step"] % config.validate_every == 0 or state["step"] == total_steps:
-                    val_loss = validate(model, val_set, config, weights, ctx, amp, skipped)
-                    log.write({"step": state["step"], "split": "val", **val_loss})
-                    if val_loss["total"] < state["best_val"]:
-                        with signals_held():  # best_val and best.pt change together
-                            state["best_val"] = val_loss["total"]
-                            checkpoint("best.pt")
-                if state["step"] % config.checkpoint_every == 0 or state["step"] == total_steps:
-                    checkpoint("last.pt")
-                if state["step"] >= total_steps:
-                    break
-            else:
-                state["epoch"] += 1
-    except KeyboardInterrupt as stop:
-        with signals_held(deliver=False):  # a second Ctrl-C must not cut the save short
-            checkpoint("last.pt", rng=boundary_rng)
-        raise Interrupted(f"training stopped at step {state['step']}; saved {out_dir / 'last.pt'}; "
-                          f"kpgen train --resume continues", signal_of(stop)) from None
-    finally:
-        bar.close()
-        log.close()
-        if ctx.world > 1 and dist.is_initialized():
-            dist.destroy_process_group()
-    return {"step": state["step"], **figures, "model": _unwrap(model), "skipped": skipped}
 
 
 def _good(batch: dict, skip_bad: bool, skipped: dict) -> dict:
@@ -313,49 +335,17 @@ def skipped_note(skipped: dict) -> str:
 
 
 def _step_scheduler_only(scheduler):
-    import warnings
-
     with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": meant so here
         warnings.simplefilter("ignore")
         scheduler.step()
 
 
-def network_from_checkpoint(ck: dict, path=None):
-    """(FFB6D with the checkpoint's weights, its FFB6DConfig); `InputError` naming ``path``
-    when the weights, the network configuration and the object library do not fit together."""
-    from kpgen.model.ffb6d import FFB6D
-
-    names = {f.name for f in fields(FFB6DConfig) if f.init}
-    try:
-        config = FFB6DConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                for k, v in ck["network"].items() if k in names})
-    except (KeyError, TypeError, ValueError) as error:
-        raise InputError(f"checkpoint holds an unusable network configuration ({type(error).__name__}: "
-                         f"{str(error)[:200]})", path) from None
-    objects = ck.get("objects") or []
-    counts = sorted({len(o["keypoints"]) for o in objects})
-    if not objects or counts != [config.n_keypoints] or max(int(o["id"]) for o in objects) >= config.n_classes:
-        raise InputError(f"checkpoint's object library ({len(objects)} objects, ids "
-                         f"{sorted(int(o['id']) for o in objects)}, keypoints {counts}) does not fit its network "
-                         f"({config.n_classes} classes, {config.n_keypoints} keypoints)", path)
-    try:
-        net = FFB6D(config)
-    except (TypeError, ValueError) as error:
-        raise InputError(f"checkpoint holds an unusable network configuration ({type(error).__name__}: "
-                         f"{str(error)[:200]})", path) from None
-    try:
-        net.load_state_dict(ck["model"])
-    except RuntimeError as error:
-        first = " ".join(line.strip() for line in str(error).splitlines())[:240]
-        raise InputError(f"checkpoint's weights do not fit its network configuration ({first})", path) from None
-    return net, config
-
-
-def check_compatible(ck: dict, net_config: FFB6DConfig, objects: list, path):
+def check_compatible(ck: dict, net_config: FFB6DConfig, records: list, path):
+    """`InputError` naming ``path`` unless checkpoint ``ck`` was made for ``net_config`` and the
+    library ``records``."""
     if ck["network"] != asdict(net_config):
         raise InputError("checkpoint was made for another network configuration", path)
-    if [(o["id"], o["mesh_sha256"]) for o in ck["objects"]] != [(o["id"], o["mesh_sha256"]) for o in objects]:
-        raise InputError("checkpoint was trained for another object library", path)
+    check_same_library(records, records_from_json(ck["objects"], path), "checkpoint", path)
 
 
 def _saved_step(out_dir: Path):
@@ -365,12 +355,6 @@ def _saved_step(out_dir: Path):
 
 def _unwrap(model):
     return model.module if hasattr(model, "module") else model
-
-
-def _augment():
-    from kpgen.datasets.augment import AugmentConfig
-
-    return AugmentConfig()
 
 
 def _loader(dataset, indices, config: TrainConfig, device: torch.device):
@@ -391,13 +375,6 @@ def _forward(model, batch, device, amp):
     with torch.autocast(device_type=device.type, enabled=amp):
         outputs = model(FFB6DInputs.from_batch(batch))
     return batch, outputs
-
-
-def train_step(model, batch, optimizer, scheduler, scaler, weights, ctx, amp) -> dict:
-    """One whole training step: `backward_step` then `apply_step`; the losses as floats."""
-    figures = backward_step(model, batch, optimizer, scaler, weights, ctx, amp)
-    apply_step(optimizer, scheduler, scaler)
-    return figures
 
 
 def backward_step(model, batch, optimizer, scaler, weights, ctx, amp) -> dict:

@@ -11,8 +11,8 @@ import pytest
 from kpgen.datasets.ffb6d_input import FFB6DDataset
 from kpgen.datasets.shards import Dataset
 from kpgen.model import metrics
-from kpgen.model.estimate import estimate_poses, oracle_outputs
-from kpgen.model.evaluate import evaluate_csv, frame_ids, keypoint_table, object_models, score_frame
+from kpgen.model.estimate import estimate_poses, keypoint_table, oracle_outputs
+from kpgen.model.evaluate import evaluate_csv, frame_ids, library, score_frame
 from kpgen.model.inputs import pipeline_config
 from kpgen.model.config import FFB6DConfig
 from kpgen.model.train import TrainConfig, train
@@ -41,8 +41,8 @@ def test_the_oracle_reaches_add_below_1_mm_on_synthetic_scenes(scenes):
     """Ground-truth labels and offsets through clustering, voting and least squares."""
     data, _ = scenes
     dataset = Dataset(data)
-    models = object_models(dataset.objects)
-    table = keypoint_table(models)
+    models = {r.id: r for r in library(dataset)}
+    table = keypoint_table(models.values())
     inputs = FFB6DDataset([data], pipeline_config(FFB6DConfig.tiny(n_points=2048)), augment=None)
     checked = 0
     for index, frame in enumerate(frame_ids(dataset)):

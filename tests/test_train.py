@@ -11,7 +11,7 @@ import torch
 
 from kpgen.errors import InputError
 from kpgen.model.checkpoint import load_checkpoint
-from kpgen.model.train import TrainConfig, train
+from kpgen.model.train import TrainConfig, read_train_config, train
 from meshes import example_library, scene_dataset
 
 TINY_CAMERA = [133.3, 133.4, 39.5, 31.5, 80, 64]
@@ -121,3 +121,19 @@ def test_a_diverging_run_stops_with_a_clear_message_and_keeps_the_last_good_chec
     failed, kept = (int(v) for v in re.search(r"at step (\d+).*\(step (\d+)\)", str(caught.value)).groups())
     assert kept == failed - 1 >= 1
     assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == kept
+
+
+def test_print_config_lists_every_setting_with_its_default(tmp_path):
+    from dataclasses import fields
+
+    from click.testing import CliRunner
+
+    from kpgen.cli.model import train_command
+
+    result = CliRunner().invoke(train_command, ["--print-config"])  # no --data, --val, --out needed
+    assert result.exit_code == 0, result.output
+    (tmp_path / "train.toml").write_text(result.output)
+    assert read_train_config(tmp_path / "train.toml") == TrainConfig()
+    assert [line.split(" = ")[0] for line in result.output.splitlines()[1:]] == [f.name for f in fields(TrainConfig)]
+    skip_bad = next(p for p in train_command.params if p.name == "skip_bad")
+    assert skip_bad.default == TrainConfig.skip_bad
