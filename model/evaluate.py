@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 from kpgen.errors import InputError, Interrupted
+from kpgen.io import staged_outputs
 from kpgen.signals import signal_of
 from kpgen.objects import check_same_library, records_from_json
 from kpgen.datasets.shards import Dataset
@@ -181,8 +182,6 @@ def write_report(records: list, frames: list, objects: dict, out_dir) -> dict:
     ``objects``: id -> `ObjectRecord`."""
     if not records:
         raise InputError("the dataset holds no object instances to score")
-    from kpgen.model.checkpoint import staged_outputs
-
     table = metrics.per_object_table(records)
     adds = np.array([r["adds"] for r in records])
     add_s = np.array([r["adds"] if r["symmetric"] else r["add"] for r in records])

@@ -14,11 +14,11 @@ import cv2
 import numpy as np
 
 from kpgen.errors import InputError
+from kpgen.io import staged_outputs
 from kpgen.geometry import intrinsics, project, to_homogeneous
 from kpgen.datasets.ffb6d_input import depth_from_mm
 from kpgen.datasets.holefill import fill_depth
 from kpgen.datasets.shards import MAX_DEPTH_MM, depth_to_mm, mm_to_depth
-from kpgen.model.checkpoint import staged_outputs
 from kpgen.model.estimate import EstimatorOptions, PoseEstimator
 
 

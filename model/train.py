@@ -30,12 +30,12 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from kpgen.errors import InputError, Interrupted, KpgenError
-from kpgen.signals import signal_of
+from kpgen.signals import signal_of, signals_held
 from kpgen.objects import check_same_library, records_from_json
 from kpgen.datasets.augment import AugmentConfig
 from kpgen.datasets.ffb6d_input import FFB6DDataset, collate, describe_bad
 from kpgen.datasets.shards import read_manifest
-from kpgen.model.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state, signals_held
+from kpgen.model.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from kpgen.model.config import PRESETS, FFB6DConfig
 from kpgen.model.ffb6d import FFB6D
 from kpgen.model.inputs import FFB6DInputs, pipeline_config

@@ -339,7 +339,8 @@ def test_a_full_disk_keeps_the_last_checkpoint_and_report_and_a_rerun_with_space
     config = train_config(tmp_path / "train.toml", max_steps=2)
 
     result = kpgen("train", "--data", data, "--val", data, "--out", run, "--config", config, "--resume")
-    line = one_line(result, "error", "cannot write checkpoint", "No space left on device", "is kept as it was")
+    line = one_line(result, "error", "cannot write checkpoint", "No space left on device",
+                    "the file there before is unchanged")
     assert re.search(r"/(last|best)\.pt: ", line)
     assert {k: v for k, v in snapshot(run).items() if k != "metrics.jsonl"} == \
         {k: v for k, v in before.items() if k != "metrics.jsonl"}
