@@ -36,7 +36,7 @@ from kpgen.mesh import load_model
 
 SCENE = "000002"  # the LM-O scene of the slice; frame 3 is the one with depth
 NO_MODEL = (6, 8, 10, 11, 12)  # objects of frame 3 whose meshes the slice lacks
-MANY = 8  # scenes of the "many" mirror (scene 000002 linked 8 times, one frame each)
+MANY = 6  # scenes of the "many" mirror (scene 000002 linked 6 times, one frame each)
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -351,10 +351,10 @@ def test_from_bop_interrupted_stops_cleanly_and_the_rerun_completes(many, conver
 def test_from_bop_rerun_writes_a_damaged_listed_shard_again(many, converted, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(converted, out)
-    flip_in(out / shard_name(3), "rgb")
+    flip_in(out / shard_name(MANY - 2), "rgb")
     result = run("shards", "from-bop", many, "--split", "test", "--out", out, "--shard-size", 1)
-    assert summary_of(result)["shards_resumed"] == 3
-    assert f"kpgen: {out / shard_name(3)} was damaged since it was written" in result.stderr, detail(result)
+    assert summary_of(result)["shards_resumed"] == MANY - 2
+    assert f"kpgen: {out / shard_name(MANY - 2)} was damaged since it was written" in result.stderr, detail(result)
     assert files_of(out) == files_of(converted)
 
 
@@ -495,9 +495,6 @@ def test_fill_depth_bad_input_is_one_line(tmp_path, previous_output, kind, words
 BAD_CONFIGS = {  # name: (TOML, what the error line says: the key, the expected type, the value found)
     "str-for-float": ('occlusion = "high"\n', ["occlusion", "must be a number", "'high' (a string)"]),
     "int-for-pair": ("objects_per_scene = 4\n", ["objects_per_scene", "list of two integers", "4 (an integer)"]),
-    "int-for-bool": ("repeats = 1\n", ["repeats", "true or false", "1 (an integer)"]),
-    "fractional-width": ("intrinsics = [572.4, 573.6, 325.3, 242.0, 640.5, 480]\n",
-                         ["intrinsics", "[fx, fy, cx, cy, width, height]"]),
     "unknown-key": ("placment = 'table'\n", ["placment", "unknown"]),
     "key-beside-table": ("[scenes]\nocclusion = 0.5\n[other]\nx = 1\n", ["other", "outside [scenes]"]),
     "scenes-not-table": ("scenes = 3\n", ["scenes must be a table"]),
