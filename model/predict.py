@@ -6,7 +6,7 @@ filled by IP-Basic and kept on the shards' 1 mm grid), so that a frame gives the
 here as in an evaluation of a dataset imported from it. Everything comes from the checkpoint
 (weights, object records with their model points): no mesh file is read.
 
-poses.json and overlay.png appear together or not at all (`staged_outputs`)."""
+poses.json and overlay.png appear together or not at all (`write_all_or_nothing`)."""
 
 import json
 
@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from kpgen.errors import InputError
-from kpgen.io import staged_outputs
+from kpgen.io import encode_image, prepare_output_dir, read_image, write_all_or_nothing
 from kpgen.geometry import intrinsics, project, to_homogeneous
 from kpgen.datasets.ffb6d_input import depth_from_mm
 from kpgen.datasets.holefill import fill_depth
@@ -29,12 +29,8 @@ def read_rgbd(rgb_path, depth_path, depth_scale: float):
     if not (np.isfinite(depth_scale) and depth_scale > 0):
         raise InputError(f"--depth-scale must be a positive number of millimetres per depth unit, "
                          f"got {depth_scale}")
-    rgb = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
-    if rgb is None:
-        raise InputError("cannot read colour image", rgb_path)
-    raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise InputError("cannot read depth image", depth_path)
+    rgb = read_image(rgb_path, cv2.IMREAD_COLOR, "colour image")
+    raw = read_image(depth_path, cv2.IMREAD_UNCHANGED, "depth image")
     if raw.ndim != 2 or raw.dtype != np.uint16:
         channels = "one channel" if raw.ndim == 2 else f"{raw.shape[2]} channels"
         to_uint16 = " (save depth as uint16 millimetres, or in other units with --depth-scale)"
@@ -86,10 +82,8 @@ def predict(checkpoint, rgb_path, depth_path, K: np.ndarray, out_dir, depth_scal
     poses = [{"obj_id": e.obj_id, "name": objects[e.obj_id].name, "R": e.R.tolist(), "t": e.t.tolist(),
               "score": e.score} for e in estimates]
     picture = overlay(rgb, K, estimates, objects)
-    with staged_outputs(out_dir, "predictions") as stage:
-        (stage / "poses.json").write_text(json.dumps(poses, indent=1) + "\n")
-        if not cv2.imwrite(str(stage / "overlay.png"), picture[..., ::-1]):
-            raise OSError(f"cannot write {stage / 'overlay.png'}")
+    write_all_or_nothing(prepare_output_dir(out_dir), {"poses.json": (json.dumps(poses, indent=1) + "\n").encode(),
+                                   "overlay.png": encode_image("overlay.png", picture[..., ::-1])}, "predictions")
     return poses
 
 
