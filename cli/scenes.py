@@ -87,7 +87,7 @@ def fill_depth_command(depth_in, depth_out, depth_scale, method, blur, max_depth
     """Fill the holes of a uint16 depth PNG with IP-Basic; writes a uint16 PNG of the same scale."""
     import numpy as np
 
-    from kpgen.datasets.bop import read_image, write_image
+    from kpgen.io import read_image, write_image
     from kpgen.datasets.holefill import fill_depth
 
     raw = read_image(depth_in, what="depth image")

@@ -45,7 +45,7 @@ def verify_command(dataset, spot_checks):
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG to write.")
 def show_command(dataset, index, out):
     """Picture of one sample: RGB with keypoints and 3D boxes, depth, filled depth, masks."""
-    from kpgen.datasets.bop import write_image
+    from kpgen.io import write_image
     from kpgen.datasets.inspect import show
 
     panel = show(dataset, index)

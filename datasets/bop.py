@@ -29,10 +29,7 @@ import os
 import re
 import shutil
 import struct
-import sys
-import tempfile
 import warnings
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,16 +37,17 @@ import cv2
 import numpy as np
 
 from kpgen.errors import InputError
-from kpgen.signals import raise_pending_stop
+from kpgen.io import encode_image, os_reason, read_image
+from kpgen.signals import raise_pending_stop, signals_held
 from kpgen.datasets.holefill import fill_depth
 from kpgen.render.silhouette import mask_extent, silhouette
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, MANIFEST, Dataset, Sample, depth_to_mm, mm_to_depth, read_manifest,
-    ShardWriter, os_reason, sha256_file, shard_name, stops_deferred, write_manifest,
+    ShardWriter, sha256_file, shard_name, write_manifest,
 )
 
 __all__ = ["from_bop", "scan_split", "read_frame", "frame_sample", "export_bop", "bop_bbox", "shard_box",
-           "write_model_ply", "read_image", "encode_image", "write_image", "VISIB_TOLERANCE_MM"]
+           "write_model_ply", "VISIB_TOLERANCE_MM"]
 
 RGB_FOLDERS = ("rgb", "gray")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -227,7 +225,7 @@ def from_bop(bop_dir, split: str, out_dir, scenes=None, shard_size: int = 500, n
     scan = scan_split(bop_dir, split, scenes)
     # Imported once the input is known to be sound (they take a second): meshes, SIFT-FPS, renderer;
     # not broken off by a stop signal (an interrupted import of open3d makes the process exit 1).
-    with stops_deferred():
+    with signals_held():
         from kpgen.datasets.library import LibraryObject, library_entries
         from kpgen.mesh import load_model
         from kpgen.render.renderer import shared_renderer
@@ -525,83 +523,6 @@ def _is_symmetric(info: dict) -> bool:
                 or info.get("kpgen_symmetric"))
 
 
-@contextmanager
-def _stderr_captured():
-    """What C libraries (libpng, libtiff, OpenCV's log) print on file descriptor 2 meanwhile,
-    caught instead of shown: yields a list that gets the lines."""
-    lines = []
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with tempfile.TemporaryFile() as capture:
-            os.dup2(capture.fileno(), 2)
-            try:
-                yield lines
-            finally:
-                os.dup2(saved, 2)
-                capture.seek(0)
-                lines += [line.strip() for line in capture.read().decode("utf-8", "replace").splitlines()
-                          if line.strip()]
-    finally:
-        os.close(saved)
-
-
-def read_image(path, flags: int = cv2.IMREAD_UNCHANGED, what: str = "image") -> np.ndarray:
-    """The image file ``path`` decoded by OpenCV with ``flags``; `InputError` naming it when it
-    is missing, unreadable or undecodable (a truncated or damaged PNG), with the decoder's
-    own words, which are not printed."""
-    path = Path(path)
-    try:
-        data = np.frombuffer(path.read_bytes(), np.uint8)
-    except FileNotFoundError:
-        raise InputError(f"no such {what} file", path) from None
-    except OSError as error:
-        raise InputError(f"cannot read {what} ({error.strerror or error})", path) from None
-    if not data.size:
-        raise InputError(f"{what} file is empty", path)
-    with _stderr_captured() as said:
-        try:
-            image = cv2.imdecode(data, flags)
-        except cv2.error as error:
-            image, said = None, [str(error).strip().splitlines()[-1]]
-    if image is None:
-        reason = "; ".join(dict.fromkeys(said)) or "not an image format OpenCV reads"
-        raise InputError(f"cannot decode {what}, it is damaged or not an image ({reason[:200]})", path)
-    return image
-
-
-def encode_image(path, image: np.ndarray) -> bytes:
-    """``image`` encoded as ``path``'s suffix says (.png, .jpg, ...); `InputError` naming it."""
-    try:
-        ok, data = cv2.imencode(Path(path).suffix or ".png", image)
-    except cv2.error:
-        ok = False
-    if not ok:
-        raise InputError(f"cannot encode a {image.dtype} {image.shape} image as {Path(path).suffix}", path)
-    return data.tobytes()
-
-
-def write_image(path, image: np.ndarray):
-    """Write ``image`` (OpenCV channel order) to ``path`` whole or not at all: encoded first,
-    then written to a temporary sibling and renamed; `InputError` naming ``path`` when that
-    fails (a full disk, a folder that is not there), the file there before left unchanged."""
-    path = Path(path)
-    data = encode_image(path, image)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except OSError as error:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write image ({os_reason(error)})", path) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def _read_rgb(path: Path) -> np.ndarray:
     image = read_image(path, cv2.IMREAD_UNCHANGED, "colour image")
     if image.dtype == np.uint16:
@@ -776,7 +697,7 @@ def export_bop(dataset_dir, bop_dir, split: str = "test", renderer=None, keypoin
     Meshes load from the manifest objects' "mesh" paths and "units". Returns a summary:
     bop_dir, split, scenes, images, instances, objects, notes.
     """
-    with stops_deferred():  # imported when used (meshes, renderer), whole (see from_bop)
+    with signals_held():  # imported when used (meshes, renderer), whole (see from_bop)
         from kpgen.mesh import load_model
         from kpgen.render.renderer import shared_renderer
 

@@ -11,8 +11,6 @@ import hashlib
 import json
 import os
 import re
-import signal
-import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +19,8 @@ import h5py
 import numpy as np
 
 from kpgen.errors import InputError
+from kpgen.io import fsync_folder, os_reason
+from kpgen.signals import signals_held
 
 FORMAT = "kpgen-shards"
 FORMAT_VERSION = 1
@@ -163,59 +163,6 @@ class _ShardFile:
             os.close(fd)
 
 
-@contextmanager
-def stops_deferred():
-    """SIGINT and SIGTERM held back during the block: for code that an exception must not
-    break off, such as the HDF5 library calling into Python (`_ShardFile`, and the flushes
-    that freeing an h5py object starts), where an interrupt would leave the library's state
-    broken (tracebacks, a crash at exit), or the import of an extension module. A signal that
-    arrives meanwhile is handled as it would have been as soon as the block ends. Python runs
-    signal handlers in the main thread only, so elsewhere there is nothing to hold back."""
-    stops = (signal.SIGINT, signal.SIGTERM)
-    previous = {s: signal.getsignal(s) for s in stops} if threading.current_thread() is threading.main_thread() else {}
-    if not previous or any(handler is None for handler in previous.values()):
-        yield
-        return
-    held = []
-    for s in stops:
-        signal.signal(s, lambda signum, frame: held.append(signum))
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        if held:
-            handler = previous[held[0]]
-            if callable(handler):
-                handler(held[0], None)
-            elif handler == signal.SIG_DFL:
-                os.kill(os.getpid(), held[0])
-
-
-def _fsync_folder(folder: Path):
-    """Make a rename in ``folder`` durable (best effort: not every file system allows it)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def os_reason(error: OSError) -> str:
-    """The operating system's words for ``error`` ("No space left on device"), also when
-    HDF5 wrapped them in its own message."""
-    if error.strerror:
-        return error.strerror
-    text = str(error)
-    found = re.search(r"error message = '([^']*)'", text)
-    return found.group(1) if found else text[:200]
-
-
 class ShardWriter:
     """Streams ``count`` samples into the shard ``path``: written to ``path.tmp`` sample by
     sample (so a shard never has to fit in memory), then flushed, fsynced and renamed by
@@ -262,7 +209,7 @@ class ShardWriter:
         """Run ``step``; on any failure or interrupt drop the shard, an OSError (also one a
         write kept) raised as `InputError` naming the shard."""
         try:
-            with stops_deferred():  # a signal held back is raised at its end, inside this try
+            with signals_held():  # a signal held back is raised at its end, inside this try
                 result = step(*args)
                 if self._io is not None:
                     self._io.raise_kept()
@@ -304,13 +251,13 @@ class ShardWriter:
         self._io.fsync_and_close()
         entry = {"file": self.path.name, "samples": self.count, "sha256": sha256_file(self.tmp)}
         os.replace(self.tmp, self.path)
-        _fsync_folder(self.path.parent)
+        fsync_folder(self.path.parent)
         return entry
 
     def abort(self):
         """Drop the unfinished shard (also when an interrupt or a failed write left the HDF5
         handle unclosable). Safe to call more than once."""
-        with stops_deferred():
+        with signals_held():
             file, self._file = self._file, None
             try:
                 if file is not None:
@@ -571,7 +518,7 @@ def write_manifest(folder, manifest: dict):
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_folder(folder)
+    fsync_folder(folder)
 
 
 @contextmanager
