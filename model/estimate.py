@@ -24,6 +24,7 @@ from kpgen.model.config import FFB6DConfig
 from kpgen.model.ffb6d import FFB6D
 from kpgen.model.fitting import pose_from_keypoints
 from kpgen.model.inputs import FFB6DInputs, pipeline_config
+from kpgen.model.refine import refine_icp
 from kpgen.model.settings import EstimatorOptions
 from kpgen.model.voting import DEFAULT_BANDWIDTH, instances_from_predictions, vote_instances
 
@@ -90,8 +91,6 @@ class PoseEstimator:
                               min_score=self.options.min_score, limits=self.limits)
 
     def _refine(self, obj_id, observed, R, t):
-        from kpgen.model.refine import refine_icp  # open3d only where ICP is asked for (start-up speed)
-
         return refine_icp(self.objects[obj_id].model_points(), None, observed, R, t)
 
 

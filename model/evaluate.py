@@ -80,6 +80,7 @@ def true_keypoints(sample, objects: dict) -> np.ndarray:
 def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, options=None, progress=None, device=None) -> dict:
     """Score a checkpoint on a dataset; writes the report into ``out_dir``; the summary.
     ``options``: a `kpgen.model.estimate.EstimatorOptions` (its defaults when None)."""
+    # here, not at the top, for start-up speed (torch): a bad CSV is refused before these load
     from kpgen.datasets.ffb6d_input import depth_from_mm, read_sample, shard_of
     from kpgen.model.estimate import EstimatorOptions, PoseEstimator
 
@@ -120,7 +121,7 @@ def evaluate_csv(csv_path, dataset_dir, out_dir) -> dict:
     rows = read_poses_csv(csv_path)
     dataset = Dataset(dataset_dir)
     check_csv_objects(rows, dataset.objects, csv_path)
-    from kpgen.datasets.ffb6d_input import read_sample
+    from kpgen.datasets.ffb6d_input import read_sample  # once the CSV is read (start-up speed: torch)
 
     frames, records = [], []
     by_frame = {}
