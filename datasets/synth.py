@@ -26,8 +26,10 @@ from scipy.spatial.transform import Rotation
 from kpgen.constants import MAX_INSTANCES
 from kpgen.errors import InputError
 from kpgen.geometry import intrinsics, look_at, pixel_rays, to_homogeneous
+from kpgen.io import IMAGE_SUFFIXES
 from kpgen.mesh import model_from_trimesh
-from kpgen.datasets.holefill import fill_depth
+from kpgen.timing import StageTimer
+from kpgen.datasets.holefill import METHODS as HOLEFILL_METHODS, fill_depth
 from kpgen.datasets.sensor import SensorModel, apply_sensor
 from kpgen.datasets.shards import Sample, depth_to_mm
 from kpgen.datasets.textures import procedural_image
@@ -40,8 +42,6 @@ INTRINSICS = {
     "linemod": (572.4114, 573.57043, 325.2611, 242.04899, 640, 480),
 }
 PLACEMENTS = ("table", "floating")
-HOLEFILL_METHODS = ("multiscale", "fast")  # kpgen.datasets.holefill.fill_depth's
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 TABLE_SIZE_M = 2.4
 
 
@@ -440,8 +440,6 @@ def visible_box(mask: np.ndarray) -> list:
 
 def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: int, timer=None) -> Sample:
     """The sample of ``seed``: scene, lit render, exact ground truth, sensor and filled depth."""
-    from kpgen.timing import StageTimer
-
     timer = timer or StageTimer()
     scene_rng, light_rng, background_rng, sensor_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
