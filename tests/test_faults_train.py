@@ -58,12 +58,12 @@ def data(tmp_path_factory, renderer):
 
 @pytest.fixture(scope="module")
 def long_data(data, tmp_path_factory):
-    """``data`` four times over (shards copied under new names): 32 frames, for an evaluation
+    """``data`` 32 times over (shards copied under new names): 256 frames, for an evaluation
     that lasts long enough to be stopped midway on a fast machine too."""
     folder = tmp_path_factory.mktemp("long")
     manifest = json.loads((data / "manifest.json").read_text())
     shards = []
-    for k in range(4 * len(manifest["shards"])):
+    for k in range(32 * len(manifest["shards"])):
         entry = manifest["shards"][k % len(manifest["shards"])]
         shutil.copy(data / entry["file"], folder / f"shard-{k:05d}.h5")
         shards.append(dict(entry, file=f"shard-{k:05d}.h5"))
@@ -284,7 +284,7 @@ def test_eval_stops_cleanly_and_leaves_the_previous_report(long_data, checkpoint
     job.wait_for(lambda: re.search(r"(?:^|\r)[1-9]frame \[", job.stderr()), "evaluated frame")
     result = job.stop(signum)
     assert result.returncode == 128 + signum, result.stderr[-3000:]
-    one_line(result, "interrupted", out, "nothing was written", "of 32 frames")
+    one_line(result, "interrupted", out, "nothing was written", "of 256 frames")
     assert snapshot(out) == before
     assert_no_tmp(out)
 
