@@ -9,6 +9,16 @@ import click
 from kpgen.errors import InputError
 
 
+def _renderer():
+    """The process's renderer, which the library functions are handed; imported here, not at
+    start-up (pyrender takes a second), and whole (an interrupted import of it exits 1)."""
+    from kpgen.signals import signals_held
+
+    with signals_held():
+        from kpgen.render.renderer import shared_renderer
+    return shared_renderer()
+
+
 @click.group("shards")
 def shards():
     """Tools for datasets of HDF5 shards (info, verify, show, export-bop, from-bop)."""
@@ -31,7 +41,7 @@ def verify_command(dataset, spot_checks):
     """Check the manifest, every shard's checksum and format, and spot-check the ground truth."""
     from kpgen.datasets.inspect import verify
 
-    problems = verify(dataset, spot_checks)
+    problems = verify(dataset, spot_checks, _renderer() if spot_checks else None)
     for problem in problems:
         click.echo(f"kpgen: error: {problem}", err=True)
     if problems:
@@ -59,9 +69,9 @@ def show_command(dataset, index, out):
 @click.option("--split", default="test", show_default=True)
 def export_bop_command(dataset, bop_dir, split):
     """Write the dataset as BOP scene folders plus models/ (mm)."""
-    from kpgen.datasets.bop import export_bop
+    from kpgen.datasets.bop_export import export_bop
 
-    summary = export_bop(dataset, bop_dir, split=split)
+    summary = export_bop(dataset, bop_dir, _renderer(), split=split)
     click.echo(json.dumps(summary, indent=2, default=str))
 
 
@@ -73,7 +83,7 @@ def export_bop_command(dataset, bop_dir, split):
 @click.option("--shard-size", default=500, show_default=True, type=click.IntRange(min=1))
 def from_bop_command(bop_dir, split, scenes, out, shard_size):
     """Convert real BOP data (LM, LM-O, YCB-V, T-LESS layouts) into shards, with filled depth."""
-    from kpgen.datasets.bop import from_bop
+    from kpgen.datasets.bop_import import from_bop
     from kpgen.io import prepare_output_dir
 
     try:
@@ -81,7 +91,7 @@ def from_bop_command(bop_dir, split, scenes, out, shard_size):
     except ValueError:
         raise InputError(f"--scenes must be comma-separated integers, got {scenes!r}") from None
     prepare_output_dir(out)
-    summary = from_bop(bop_dir, split, out, scenes=scene_ids, shard_size=shard_size)
+    summary = from_bop(bop_dir, split, out, _renderer(), scenes=scene_ids, shard_size=shard_size)
     for note in summary.get("notes", []):
         click.echo(f"kpgen: {note}", err=True)
     click.echo(json.dumps({k: v for k, v in summary.items() if k != "notes"}, indent=2, default=str))

@@ -43,7 +43,10 @@ def info(folder) -> dict:
 def verify(folder, spot_checks: int = 3, renderer=None) -> list:
     """Problems found (empty when the dataset is sound): manifest, shard files, checksums,
     format versions, sample counts, and a ground-truth spot check of ``spot_checks``
-    samples (stored masks and visible fractions against instances re-rendered alone)."""
+    samples (stored masks and visible fractions against instances re-rendered alone) with
+    ``renderer``, a `kpgen.render.Renderer` its owner makes (needed when ``spot_checks`` > 0)."""
+    if spot_checks > 0 and renderer is None:
+        raise ValueError("verify with spot checks needs a renderer")
     folder = Path(folder)
     manifest = read_manifest(folder)
     problems = []
@@ -82,10 +85,6 @@ def _spot_check(folder, manifest, count, renderer) -> list:
             models[o["id"]] = load_model(o["mesh"], units=o.get("units", "auto"), name=o.get("name"))
     if not models or len(dataset) == 0:
         return []
-    if renderer is None:
-        from kpgen.render.renderer import shared_renderer
-
-        renderer = shared_renderer()
     problems = []
     picks = np.unique(np.linspace(0, len(dataset) - 1, count).round().astype(int))
     for index in picks:

@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 
 from conftest import LMO, SHARED_MESHES, asset
-from kpgen.datasets.bop import bop_bbox, export_bop, from_bop, shard_box, write_model_ply
+from kpgen.datasets.bop import bop_bbox, shard_box
+from kpgen.datasets.bop_export import export_bop
+from kpgen.datasets.bop_import import from_bop
+from kpgen.datasets.ply import write_model_ply
 from kpgen.datasets.library import LibraryObject, library_entries
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, Dataset, Sample, depth_to_mm, shard_name, write_manifest, write_shard,
@@ -335,45 +338,45 @@ def minimal_bop(root, scene_gt='{"0": []}', scene_camera='{"0": {"cam_K": [1,0,0
     return root
 
 
-def test_bad_bop_input_names_the_path(tmp_path):
+def test_bad_bop_input_names_the_path(tmp_path, renderer):
     with pytest.raises(InputError) as error:
-        from_bop(tmp_path / "nowhere", "test", tmp_path / "out")
+        from_bop(tmp_path / "nowhere", "test", tmp_path / "out", renderer=renderer)
     assert str(tmp_path / "nowhere") in str(error.value)
     root = minimal_bop(tmp_path / "bop")
     with pytest.raises(InputError, match="no split 'train_pbr'") as error:
-        from_bop(root, "train_pbr", tmp_path / "out")
+        from_bop(root, "train_pbr", tmp_path / "out", renderer=renderer)
     assert str(root / "train_pbr") in str(error.value)
     with pytest.raises(InputError, match="no scene 7") as error:
-        from_bop(root, "test", tmp_path / "out", scenes=[7])
+        from_bop(root, "test", tmp_path / "out", scenes=[7], renderer=renderer)
     assert "000007" in str(error.value)
     (root / "test" / "000001" / "scene_gt.json").write_text('{"0": [{"cam_R_m2c": [1, 0]')
     with pytest.raises(InputError, match="cannot read JSON") as error:
-        from_bop(root, "test", tmp_path / "out")
+        from_bop(root, "test", tmp_path / "out", renderer=renderer)
     assert str(root / "test" / "000001" / "scene_gt.json") in str(error.value)
     (root / "test" / "000001" / "scene_gt.json").write_text(
         '{"0": [{"cam_R_m2c": [1, 0], "cam_t_m2c": [0, 0, 1], "obj_id": 1}]}')
     with pytest.raises(InputError, match="cam_R_m2c must be 9") as error:
-        from_bop(root, "test", tmp_path / "out")
+        from_bop(root, "test", tmp_path / "out", renderer=renderer)
     assert "scene_gt.json" in str(error.value)
     (root / "test" / "000001" / "scene_gt.json").write_text('{"0": []}')
     (root / "test" / "000001" / "scene_camera.json").write_text('{"0": {"cam_K": [1, 2, 3]}}')
     with pytest.raises(InputError, match="cam_K must be 9") as error:
-        from_bop(root, "test", tmp_path / "out")
+        from_bop(root, "test", tmp_path / "out", renderer=renderer)
     assert "scene_camera.json" in str(error.value)
     os.remove(root / "test" / "000001" / "scene_camera.json")
     with pytest.raises(InputError, match="file not found") as error:
-        from_bop(root, "test", tmp_path / "out")
+        from_bop(root, "test", tmp_path / "out", renderer=renderer)
     assert "scene_camera.json" in str(error.value)
 
 
-def test_bad_export_input_names_the_path(tmp_path, round_trip):
+def test_bad_export_input_names_the_path(tmp_path, round_trip, renderer):
     with pytest.raises(InputError, match="not a kpgen dataset") as error:
-        export_bop(tmp_path, tmp_path / "bop")
+        export_bop(tmp_path, tmp_path / "bop", renderer)
     assert str(tmp_path) in str(error.value)
     taken = tmp_path / "taken"
     taken.mkdir()
     (taken / "something").write_text("x")
     with pytest.raises(InputError, match="not empty") as error:
-        export_bop(round_trip["original"].folder, taken)
+        export_bop(round_trip["original"].folder, taken, renderer)
     assert str(taken) in str(error.value)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]  # no temporary folder left

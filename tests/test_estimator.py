@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from conftest import LMO, asset
-from kpgen.datasets.bop import from_bop
+from kpgen.datasets.bop_import import from_bop
 from kpgen.geometry import intrinsics
 from kpgen.model.checkpoint import load_checkpoint
 from kpgen.model.estimate import estimate_poses, kept_instances, oracle_outputs

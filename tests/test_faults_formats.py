@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from conftest import LMO, asset
-from kpgen.datasets.bop import frame_sample, scan_split
+from kpgen.datasets.bop_import import frame_sample, scan_split
 from kpgen.datasets.inspect import info, show
 from kpgen.datasets.shards import (
     Dataset, Sample, ShardReader, sha256_file, shard_name, write_manifest, write_shard,

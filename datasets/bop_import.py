@@ -1,0 +1,570 @@
+"""The BOP import job: real (or other people's synthetic) BOP frames as kpgen shards.
+
+`scan_split` reads and checks a split's tables before anything is written, `frame_sample`
+turns one frame into a shard `Sample`, `from_bop` streams the frames into shards and a
+manifest and resumes an interrupted conversion. Visibility of rendered masks follows the BOP
+toolkit's "bop19" rule: a pixel of an object's rendered silhouette is visible where the
+sensor has no reading or where the rendered surface lies at most a tolerance behind the
+reading (one-sided: a reading farther than the object means nothing stands in front of it).
+"""
+
+from __future__ import annotations
+
+import struct
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from kpgen.constants import MAX_INSTANCES, VISIB_TOLERANCE_MM
+from kpgen.errors import InputError
+from kpgen.geometry import to_homogeneous
+from kpgen.io import IMAGE_SUFFIXES, read_image
+from kpgen.signals import raise_pending_stop, signals_held
+from kpgen.datasets.bop import (
+    DEPTH_SUFFIXES, RGB_FOLDERS, SCENE_NAME, bop_bbox, check_depth_scale, check_gt_info_entry, is_symmetric,
+    load_models_info, load_scene_camera, load_scene_gt, load_scene_gt_info, rendered_silhouette, shard_box,
+    stop_signals_first,
+)
+from kpgen.datasets.holefill import fill_depth
+from kpgen.datasets.shards import (
+    FORMAT, FORMAT_VERSION, MANIFEST, Sample, depth_to_mm, mm_to_depth, read_manifest, ShardWriter,
+    sha256_file, shard_name, write_manifest,
+)
+
+__all__ = ["from_bop", "scan_split", "SplitScan", "read_frame", "frame_sample"]
+
+
+@dataclass
+class _Frame:
+    scene: int
+    image: int
+    rgb: Path
+    depth: Path
+    camera: dict
+    gt: list  # [(gt index, obj_id, R (3,3) float64, t (3,) float64 mm)]
+    gt_info: list | None
+    mask_visib: Path | None  # the scene's mask_visib folder, when it has one
+    size: tuple | None = None  # (height, width), from the colour image's header
+
+
+@dataclass
+class SplitScan:
+    """What `scan_split` found: the frames to convert (scene, then image order), the scene
+    ids, the mask source per scene ("mask_visib" or "rendered"), the frames skipped
+    ("SCENE/IMAGE"), the object ids with a model file (``present``: id -> PLY path) and
+    without (``missing``), which of those present are symmetric (models_info.json's
+    symmetries) and one note per skipped frame and per missing model."""
+
+    scene_ids: list
+    frames: list
+    masks: dict
+    skipped: list
+    present: dict
+    missing: list
+    symmetric: dict
+    notes: list
+
+
+# =========================================================================== the scan
+
+
+def scan_split(bop_dir, split: str, scenes=None) -> SplitScan:
+    """Read and check everything of a BOP split that `from_bop` needs before it converts a
+    frame: the scene folders, their JSON tables, models_info.json, which frames have colour
+    and depth images (and the colour images' headers), which objects have models, and that
+    every mask of a kept instance is there. Decodes no image. `InputError` naming the file or
+    folder on anything missing or malformed, so that a conversion fails before it writes
+    anything."""
+    bop_dir = Path(bop_dir).absolute()
+    split_dir = _split_dir(bop_dir, split)
+    scene_ids = _scene_ids(split_dir, scenes)
+    notes, skipped, frames, masks = [], [], [], {}
+    for scene in scene_ids:
+        scene_frames, scene_skipped, masks[scene] = _scene_frames(split_dir / f"{scene:06d}", scene)
+        frames += scene_frames
+        for name, why in scene_skipped:
+            skipped.append(name)
+            notes.append(f"frame {name} skipped: {why}")
+    if not frames:
+        first = f"; frame {notes[0][6:]}" if notes else ""
+        raise InputError(f"no frame of the split has both a colour and a depth image{first}", split_dir)
+    models_dir = bop_dir / "models"
+    if not models_dir.is_dir():
+        raise InputError("BOP folder has no models folder", models_dir)
+    info = load_models_info(models_dir / "models_info.json")
+    present, missing = _find_models(frames, models_dir)
+    for obj_id in missing:
+        notes.append(f"object {obj_id} has no model ({models_dir / f'obj_{obj_id:06d}.ply'}); "
+                     f"its instances are dropped")
+    _check_masks(frames, present)
+    for frame in frames:
+        frame.size = _image_size(frame.rgb)
+    symmetric = {i: is_symmetric(info.get(i, {})) for i in sorted(present)}
+    return SplitScan(scene_ids, frames, masks, skipped, dict(sorted(present.items())), missing, symmetric, notes)
+
+
+def _split_dir(bop_dir: Path, split: str) -> Path:
+    """The split's folder, checked to be there (`InputError` listing the splits there are)."""
+    if not bop_dir.is_dir():
+        raise InputError("no such BOP dataset folder", bop_dir)
+    split_dir = bop_dir / split
+    if not split_dir.is_dir():
+        found = sorted(p.name for p in bop_dir.iterdir() if p.is_dir() and p.name not in ("models",))
+        raise InputError(f"no split {split!r} in this BOP folder (it has: {', '.join(found) or 'none'})",
+                         split_dir)
+    return split_dir
+
+
+def _find_models(frames: list, models_dir: Path) -> tuple:
+    """({obj_id: PLY path} of the frames' objects with a model, sorted [obj_id] of those
+    without); `InputError` when no object has one."""
+    present, missing = {}, []
+    for frame in frames:
+        for _, obj_id, _, _ in frame.gt:
+            if obj_id in present or obj_id in missing:
+                continue
+            mesh = models_dir / f"obj_{obj_id:06d}.ply"
+            if mesh.is_file():
+                present[obj_id] = mesh
+            else:
+                missing.append(obj_id)
+    missing.sort()
+    if missing and not present:
+        raise InputError(f"no object of the split's frames has a model here (none of "
+                         f"{', '.join(f'obj_{i:06d}.ply' for i in missing[:5])}{', ...' if len(missing) > 5 else ''})",
+                         models_dir)
+    return present, missing
+
+
+def _check_masks(frames: list, present: dict):
+    """`InputError` for a kept instance whose mask_visib file is missing, so that none is
+    found missing mid-way."""
+    for frame in frames:
+        if frame.mask_visib is None:
+            continue
+        for index, obj_id, _, _ in frame.gt:
+            path = frame.mask_visib / f"{frame.image:06d}_{index:06d}.png"
+            if obj_id in present and not path.is_file():
+                raise InputError(f"mask of image {frame.image} instance {index} is missing (the scene has a "
+                                 f"mask_visib folder, so every instance needs its mask)", path)
+
+
+def _listing(names: list, most: int = 5) -> str:
+    names = sorted(names)
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def _scene_ids(split_dir: Path, scenes) -> list:
+    """The sorted scene ids to convert: ``scenes`` checked, or every scene folder of the split."""
+    if scenes is None:
+        entries = sorted(split_dir.iterdir())
+        ids = sorted(int(p.name) for p in entries if p.is_dir() and SCENE_NAME.fullmatch(p.name))
+        if not ids:
+            numbered = [p.name for p in entries if p.is_dir() and p.name.isascii() and p.name.isdigit()]
+            found = (f"its numbered folders {_listing(numbered)} do not have six digits" if numbered else
+                     f"it holds {_listing([p.name + ('/' if p.is_dir() else '') for p in entries])}" if entries
+                     else "it is empty")
+            raise InputError(f"split holds no BOP scene folders (six-digit names such as 000001); {found}",
+                             split_dir)
+        return ids
+    ids = []
+    for scene in scenes:
+        try:
+            scene = int(scene)
+        except (TypeError, ValueError):
+            raise InputError(f"scene id {scene!r} is not a number", split_dir) from None
+        if not 0 <= scene <= 999999:
+            raise InputError(f"scene id {scene} is not a BOP scene id (0..999999)", split_dir)
+        if not (split_dir / f"{scene:06d}").is_dir():
+            raise InputError(f"no scene {scene} in split {split_dir.name!r}", split_dir / f"{scene:06d}")
+        ids.append(scene)
+    return sorted(set(ids))
+
+
+def _find_file(folder: Path, stem: str, suffixes) -> Path | None:
+    for suffix in suffixes:
+        path = folder / (stem + suffix)
+        if path.is_file():
+            return path
+    return None
+
+
+def _scene_frames(scene_dir: Path, scene: int):
+    """(frames, skipped [(name, why)], mask source) of one scene folder, tables checked."""
+    gt_path, camera_path = scene_dir / "scene_gt.json", scene_dir / "scene_camera.json"
+    info_path = scene_dir / "scene_gt_info.json"
+    gt_table, cameras = load_scene_gt(gt_path), load_scene_camera(camera_path)
+    info_table = load_scene_gt_info(info_path) if info_path.is_file() else None
+    rgb_dir = next((scene_dir / n for n in RGB_FOLDERS if (scene_dir / n).is_dir()), None)
+    if rgb_dir is None:
+        raise InputError(f"scene has no {' or '.join(RGB_FOLDERS)} folder", scene_dir)
+    depth_dir = scene_dir / "depth"
+    mask_dir = scene_dir / "mask_visib" if (scene_dir / "mask_visib").is_dir() else None
+    for im_id in gt_table:
+        if im_id not in cameras:
+            raise InputError(f"image {im_id} of {gt_path.name} has no camera", camera_path)
+    frames, skipped = [], []
+    for im_id in sorted(cameras):
+        name = f"{scene:06d}/{im_id:06d}"
+        K, camera = cameras[im_id]
+        gt = [(index, *entry) for index, entry in enumerate(gt_table.get(im_id, []))]
+        gt_info = None if info_table is None else _gt_info(info_table.get(im_id), im_id, len(gt), info_path)
+        rgb = _find_file(rgb_dir, f"{im_id:06d}", IMAGE_SUFFIXES)
+        depth = _find_file(depth_dir, f"{im_id:06d}", DEPTH_SUFFIXES) if depth_dir.is_dir() else None
+        if rgb is None:
+            skipped.append((name, f"no colour image ({rgb_dir / f'{im_id:06d}'}.*)"))
+            continue
+        if depth is None:
+            skipped.append((name, f"no depth image ({depth_dir / f'{im_id:06d}.png'})"))
+            continue
+        scale = check_depth_scale(camera, im_id, camera_path)
+        frames.append(_Frame(scene, im_id, rgb, depth, {"K": K, "depth_scale": scale}, gt, gt_info, mask_dir))
+    return frames, skipped, "mask_visib" if mask_dir is not None else "rendered"
+
+
+def _gt_info(entries, im_id: int, count: int, path: Path) -> list:
+    """One image's scene_gt_info.json entries, checked to be ``count`` (its scene_gt.json's)."""
+    if not isinstance(entries, list) or len(entries) != count:
+        raise InputError(f"image {im_id}: expected {count} entries like scene_gt.json", path)
+    for index, entry in enumerate(entries):
+        check_gt_info_entry(entry, f"image {im_id}, instance {index}", path)
+    return entries
+
+
+def _image_size(path: Path) -> tuple:
+    """(height, width) of an image, from its header only."""
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # only the header is read
+            with Image.open(path) as image:
+                return image.size[1], image.size[0]
+    except (OSError, SyntaxError, ValueError, EOFError, struct.error, Image.DecompressionBombError) as error:
+        # Pillow's words for damaged headers: SyntaxError "broken PNG file", ...
+        raise InputError(f"cannot read the image's header, it is damaged or not an image ({error})", path) from None
+
+
+# =========================================================================== one frame
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    image = read_image(path, cv2.IMREAD_UNCHANGED, "colour image")
+    if image.dtype == np.uint16:
+        image = (image.astype(np.float64) / 257.0).round().astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise InputError(f"unsupported colour image type {image.dtype}", path)
+    if image.ndim == 2:
+        return np.repeat(image[..., None], 3, axis=2)
+    if image.shape[2] == 1:
+        return np.repeat(image, 3, axis=2)
+    return np.ascontiguousarray(cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2RGB))
+
+
+def _read_depth_mm(path: Path, scale: float) -> np.ndarray:
+    """(H,W) uint16 mm: the image times depth_scale, rounded and clipped."""
+    raw = read_image(path, cv2.IMREAD_UNCHANGED, "depth image")
+    if raw.ndim != 2:
+        raise InputError(f"depth image must have one channel, has shape {raw.shape}", path)
+    if scale == 1.0 and raw.dtype == np.uint16:
+        return raw
+    with np.errstate(over="ignore", invalid="ignore"):
+        mm = np.nan_to_num(raw.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0) * scale
+        return np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+
+
+def read_frame(frame: _Frame) -> tuple:
+    """(rgb (H,W,3) uint8, depth (H,W) uint16 mm) of a frame of `scan_split`; `InputError`
+    naming the image that cannot be decoded or whose size differs from the other's."""
+    rgb = _read_rgb(frame.rgb)
+    depth = _read_depth_mm(frame.depth, frame.camera["depth_scale"])
+    if depth.shape != rgb.shape[:2]:
+        raise InputError(f"depth image is {depth.shape[1]}x{depth.shape[0]}, colour image "
+                         f"{rgb.shape[1]}x{rgb.shape[0]}", frame.depth)
+    return rgb, depth
+
+
+def frame_sample(frame: _Frame, models: dict, renderer, tolerance_mm: float = VISIB_TOLERANCE_MM):
+    """(Sample, number of instances dropped for want of a model) of one frame of `scan_split`;
+    ``models``: object id -> `ObjectModel` (mm meshes loaded with units="mm"). `InputError`
+    naming the image or mask that cannot be decoded or does not fit."""
+    rgb, depth = read_frame(frame)
+    K = frame.camera["K"]
+    kept = [g for g in frame.gt if g[1] in models]
+    if len(kept) > MAX_INSTANCES:
+        raise InputError(f"image {frame.image} has {len(kept)} instances, more than {MAX_INSTANCES}",
+                         frame.rgb.parent.parent / "scene_gt.json")
+    poses = np.zeros((len(kept), 3, 4))
+    for k, (_, _, R, t) in enumerate(kept):
+        poses[k, :, :3], poses[k, :, 3] = R, t / 1000.0
+    pose4 = [to_homogeneous(p[:, :3], p[:, 3]) for p in poses]
+    if frame.mask_visib is not None:
+        instance = _stored_instances(frame, kept, depth.shape)
+    else:
+        instance = _rendered_instances(kept, pose4, models, renderer, K, depth, tolerance_mm)
+    visib, bbox = _visibility(frame, kept, instance, pose4, models, renderer)
+    filled = depth_to_mm(fill_depth(mm_to_depth(depth)))
+    sample = Sample(rgb=rgb, depth=depth, depth_filled=filled, instance=instance,
+                    K=K.astype(np.float32), obj_id=np.array([g[1] for g in kept], np.int16),
+                    pose=poses.astype(np.float32), visib_fract=visib, bbox_visib=bbox, seed=-1)
+    return sample, len(frame.gt) - len(kept)
+
+
+def _stored_instances(frame: _Frame, kept: list, shape: tuple) -> np.ndarray:
+    """(H,W) uint8 instance map from the frame's mask_visib files (the earlier instance wins)."""
+    height, width = shape
+    instance = np.zeros((height, width), np.uint8)
+    for k, (index, _, _, _) in enumerate(kept, 1):
+        path = frame.mask_visib / f"{frame.image:06d}_{index:06d}.png"
+        mask = read_image(path, cv2.IMREAD_GRAYSCALE, "mask")
+        if mask.shape != (height, width):
+            raise InputError(f"mask is {mask.shape[1]}x{mask.shape[0]}, image {width}x{height}", path)
+        instance[(mask > 0) & (instance == 0)] = k
+    return instance
+
+
+def _rendered_instances(kept, pose4, models, renderer, K, depth, tolerance_mm) -> np.ndarray:
+    """(H,W) uint8 instance map of the kept instances rendered together at their poses,
+    cut where the sensor ``depth`` (uint16 mm) reads more than ``tolerance_mm`` in front."""
+    height, width = depth.shape
+    if not kept:
+        return np.zeros((height, width), np.uint8)
+    instance, rendered = renderer.render_masks([(models[g[1]], p) for g, p in zip(kept, pose4)],
+                                               K, width, height)
+    instance = instance.copy()
+    rendered_mm = rendered.astype(np.float64) * 1000.0
+    visible = (depth == 0) | (rendered_mm - depth <= tolerance_mm)
+    instance[~visible] = 0
+    return instance
+
+
+def _visibility(frame: _Frame, kept, instance, pose4, models, renderer) -> tuple:
+    """(visib_fract (M,) float32, bbox_visib (M,4) int32 shard boxes) of the kept instances:
+    from scene_gt_info.json when the scene has one, else from the instance map and each
+    instance's whole silhouette rendered alone."""
+    height, width = instance.shape
+    visib = np.zeros(len(kept), np.float32)
+    bbox = np.full((len(kept), 4), -1, np.int32)
+    for k, (index, obj_id, _, _) in enumerate(kept):
+        if frame.gt_info is not None:
+            visib[k] = float(frame.gt_info[index]["visib_fract"])
+            bbox[k] = shard_box(np.asarray(frame.gt_info[index]["bbox_visib"], dtype=np.float64).round())
+        else:
+            mask = instance == k + 1
+            px_all = rendered_silhouette(renderer, models[obj_id], pose4[k], frame.camera["K"], width, height)[1]
+            visib[k] = mask.sum() / px_all if px_all else 0.0
+            bbox[k] = shard_box(bop_bbox(mask))
+    return visib, bbox
+
+
+# =========================================================================== the conversion
+
+
+@stop_signals_first
+def from_bop(bop_dir, split: str, out_dir, renderer, scenes=None, shard_size: int = 500, n_keypoints: int = 8,
+             progress=None, visib_tolerance_mm: float = VISIB_TOLERANCE_MM) -> dict:
+    """Convert the BOP scenes of ``split`` into a kpgen dataset (shards + manifest) in ``out_dir``.
+
+    Args:
+        bop_dir: the BOP dataset folder (holding ``models/`` and ``SPLIT/``).
+        split: the split folder name ("test", "train_pbr", "train_real", "test_primesense", ...).
+        out_dir: the dataset folder to write; created when absent. A folder that already holds
+            this very conversion (same source and settings) is resumed: its listed shards are
+            kept, the rest written; any other non-empty folder is refused.
+        renderer: the `kpgen.render.Renderer` to use (its owner makes and closes it).
+        scenes: scene ids (ints) to convert; all scene folders of the split when None.
+        shard_size: most samples per shard (a shard also ends where the image size changes).
+        n_keypoints: keypoints per object for the manifest's library (``kpgen select`` files
+            next to the mesh are used when present, else SIFT-FPS runs, a few seconds an object).
+        progress: called as ``progress(done, total)`` after each frame (frames of this run).
+        visib_tolerance_mm: the visibility tolerance of rendered instance masks.
+
+    Per frame (sorted scene id, then image id): ``pose`` (M,3,4) float32 metres
+    (``R = cam_R_m2c``, ``t = cam_t_m2c / 1000``), ``K`` float32, ``depth`` uint16 mm
+    (``png * depth_scale``, rounded, clipped to 0..65535), ``depth_filled`` (IP-Basic
+    `fill_depth` with its defaults), ``rgb`` (grey images replicated to three channels),
+    ``obj_id``, ``visib_fract`` and ``bbox_visib`` from ``scene_gt_info.json`` when the scene has
+    one (else computed from the instance map and the instance rendered alone, the whole
+    silhouette counted as BOP does), ``seed`` -1. ``bbox_visib`` is converted to the shard
+    convention (`shard_box`: w, h + 1).
+    The instance map comes from ``mask_visib/`` when the scene has it; otherwise the
+    instances with models are rendered together at their GT poses and a pixel stays with its
+    instance only where the sensor depth is missing or the rendered surface lies at most
+    ``visib_tolerance_mm`` behind the reading (so occluders without a model cut the masks).
+
+    Instances whose ``models/obj_XXXXXX.ply`` is missing are dropped (one note per object
+    id); frames without a depth (or colour) image are skipped with a note each.
+
+    Returns a summary: out_dir, samples, shards, shards_written, shards_resumed, scenes,
+    objects (ids in the library), frames_skipped ("SCENE/IMAGE"), instances_dropped (in the
+    frames this run converted), masks ("mask_visib" or "rendered" per scene id) and notes.
+
+    Raises `InputError` naming the file or folder on a missing folder, split, scene, table,
+    depth_scale or mask, on malformed JSON, on undecodable images and on images that do not
+    match their tables; everything but the images is checked (`scan_split`) before anything
+    is written. A conversion that fails or is interrupted keeps only its complete, listed
+    shards (none: the folder is left as it was found), and the same call again continues.
+
+    (Over 60 lines only for this docstring, the contract of the conversion; the code is 35.)
+    """
+    bop_dir = Path(bop_dir).absolute()
+    out_dir = Path(out_dir).absolute()
+    if shard_size < 1:
+        raise InputError(f"shard_size must be at least 1, got {shard_size}")
+    scan = scan_split(bop_dir, split, scenes)
+    # Imported once the input is known to be sound (they take a second): meshes, SIFT-FPS;
+    # not broken off by a stop signal (an interrupted import of open3d makes the process exit 1).
+    with signals_held():
+        from kpgen.datasets.library import LibraryObject, library_entries
+        from kpgen.mesh import load_model
+
+    notes = list(scan.notes)
+    library = [LibraryObject(i, f"obj_{i:06d}", mesh, units="mm", symmetric=scan.symmetric[i])
+               for i, mesh in scan.present.items()]
+    base = _manifest_base(bop_dir, split, scan, shard_size, n_keypoints, visib_tolerance_mm)
+    old = _previous_run(out_dir, base)  # before the (slow) library, so a wrong folder fails fast
+    base["objects"] = library_entries(library, n_keypoints, renderer) if library else []
+    models = {o.id: load_model(o.mesh, units="mm", name=o.name) for o in library}
+    done = _resumable_shards(out_dir, old, base["objects"], notes)
+    write_manifest(out_dir, dict(base, shards=done))
+    job = _Conversion(out_dir, base, models, renderer, visib_tolerance_mm, progress, len(scan.frames))
+    try:
+        shards, dropped = job.write(_shard_plan(scan.frames, shard_size, scan.present), done)
+    except BaseException:
+        if old is None and not any(out_dir.glob("shard-*.h5")):  # no shard complete: leave the folder as found
+            (out_dir / MANIFEST).unlink(missing_ok=True)
+        raise
+    if done:
+        notes.append(f"resumed: {len(done)} shard(s) already listed in {out_dir / MANIFEST} were kept")
+    return {
+        "out_dir": str(out_dir), "samples": sum(s["samples"] for s in shards), "shards": len(shards),
+        "shards_written": len(shards) - len(done), "shards_resumed": len(done), "scenes": scan.scene_ids,
+        "objects": sorted(scan.present), "frames_skipped": scan.skipped, "instances_dropped": dropped,
+        "masks": scan.masks, "notes": notes,
+    }
+
+
+def _manifest_base(bop_dir: Path, split: str, scan: SplitScan, shard_size: int, n_keypoints: int,
+                   visib_tolerance_mm: float) -> dict:
+    """The manifest of a conversion without its objects and shards: what a resumed run must match."""
+    return {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "seed": None,
+        "source": {"bop_dir": str(bop_dir), "split": split, "scenes": scan.scene_ids},
+        "settings": {"kind": "bop", "shard_size": shard_size, "n_keypoints": n_keypoints,
+                     "visib_tolerance_mm": float(visib_tolerance_mm),
+                     "depth_filled": "kpgen.datasets.holefill.fill_depth defaults"},
+    }
+
+
+@dataclass
+class _Conversion:
+    """The shard writing of one `from_bop` run: what every shard needs, and the frame count."""
+
+    out_dir: Path
+    base: dict
+    models: dict
+    renderer: object
+    tolerance_mm: float
+    progress: object
+    total: int
+
+    def write(self, plan: list, done: list) -> tuple:
+        """(all shard entries, instances dropped): the shards of ``plan`` after the ``done``
+        ones written one by one, each listed in the manifest once it is complete."""
+        shards, dropped = list(done), 0
+        finished = sum(len(chunk) for chunk, _, _ in plan[:len(done)])
+        for chunk, max_instances, size in plan[len(done):]:
+            entry, lost = self._shard(len(shards), chunk, max_instances, size, finished)
+            shards.append(entry)
+            dropped += lost
+            finished += len(chunk)
+            write_manifest(self.out_dir, dict(self.base, shards=shards))
+        return shards, dropped
+
+    def _shard(self, index: int, chunk: list, max_instances: int, size: tuple, finished: int) -> tuple:
+        """(manifest entry, instances dropped) of shard ``index`` written from the frames ``chunk``;
+        a failed shard leaves no file behind."""
+        height, width = size
+        writer, dropped = None, 0
+        try:
+            writer = ShardWriter(self.out_dir / shard_name(index), len(chunk), height, width, max_instances)
+            for position, frame in enumerate(chunk):
+                raise_pending_stop()  # a stop signal that landed in a finaliser was swallowed there
+                sample, lost = frame_sample(frame, self.models, self.renderer, self.tolerance_mm)
+                if sample.rgb.shape[:2] != (height, width):
+                    raise InputError(f"image is {sample.rgb.shape[1]}x{sample.rgb.shape[0]}, its header "
+                                     f"said {width}x{height}", frame.rgb)
+                dropped += lost
+                writer.write(position, sample)
+                if self.progress is not None:
+                    self.progress(finished + position + 1, self.total)
+            raise_pending_stop()
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
+        return writer.close(), dropped
+
+
+def _previous_run(out_dir: Path, base: dict) -> dict | None:
+    """The manifest of an earlier run of this conversion in ``out_dir``, None for a new or
+    empty folder (created); `InputError` for a folder holding anything else."""
+    if (out_dir / MANIFEST).is_file():
+        old = read_manifest(out_dir)
+        if old.get("source") != base["source"] or old.get("settings") != base["settings"]:
+            raise InputError("folder holds another dataset (different source or settings); "
+                             "choose an empty or new folder", out_dir)
+        return old
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise InputError("output path exists and is not a folder", out_dir)
+        leftovers = [p for p in out_dir.iterdir() if not p.name.endswith(".tmp") and p.name != "manifest.lock"]
+        if leftovers:
+            raise InputError("output folder is not empty and holds no kpgen dataset", out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"cannot create output folder ({error.strerror or error})", out_dir) from None
+    return None
+
+
+def _resumable_shards(out_dir: Path, old: dict | None, objects: list, notes: list) -> list:
+    """The shard entries of the earlier run that can be kept: the first ones listed, in
+    order, whose files are there with the listed checksum (from the first missing or
+    damaged one on, the shards are written again, said in ``notes``)."""
+    if old is None:
+        return []
+    if [(o.get("id"), o.get("mesh_sha256")) for o in old.get("objects", [])] != [
+            (o["id"], o["mesh_sha256"]) for o in objects]:
+        raise InputError("folder holds a conversion with other object models; choose an empty or new folder",
+                         out_dir)
+    done = []
+    for k, entry in enumerate(old.get("shards", [])):
+        path = out_dir / entry["file"]
+        if entry["file"] != shard_name(k) or not path.is_file():
+            break
+        if sha256_file(path) != entry["sha256"]:
+            notes.append(f"{path} was damaged since it was written: it and the shards after it are written again")
+            break
+        done.append(entry)
+    return done
+
+
+def _shard_plan(frames: list, shard_size: int, models) -> list:
+    """(frames, most instances, (height, width)) of each shard: runs of at most
+    ``shard_size`` consecutive frames of one image size, so that every shard is streamed to
+    disk frame by frame. ``models``: the object ids with a model."""
+    plan, chunk, size = [], [], None
+    for frame in frames:
+        frame_size = frame.size
+        if chunk and (len(chunk) == shard_size or frame_size != size):
+            plan.append((chunk, size))
+            chunk = []
+        chunk.append(frame)
+        size = frame_size
+    if chunk:
+        plan.append((chunk, size))
+    return [(c, max(sum(g[1] in models for g in f.gt) for f in c), s) for c, s in plan]
