@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from kpgen.io import write_atomic, write_image
+from kpgen.mesh import vertex_normals
 
 __all__ = ["write_model_ply", "vertex_normals", "sample_texture"]
 
@@ -97,15 +98,3 @@ def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     y = ((1.0 - uv[:, 1]) * height - 0.5).astype(np.float32).reshape(-1, 1)
     sampled = cv2.remap(texture, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     return sampled.reshape(-1, 3).astype(np.uint8)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V,3) of ``vertices`` (V,3) and ``faces`` (F,3);
-    zero for unused vertices."""
-    a, b, c = (vertices[faces[:, i]] for i in range(3))
-    face_normals = np.cross(b - a, c - a)
-    normals = np.zeros_like(vertices)
-    for i in range(3):
-        np.add.at(normals, faces[:, i], face_normals)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)

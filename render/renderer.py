@@ -16,6 +16,7 @@ import numpy as np
 
 from kpgen.errors import SetupError
 from kpgen.geometry import CV_TO_GL, transform
+from kpgen.mesh import vertex_normals
 from kpgen.render.shading import shade
 
 GL_PLATFORMS = ("egl", "osmesa")
@@ -199,7 +200,7 @@ class Renderer:
         pyrender = self._pyrender
         primitives = []
         for part in model.parts:
-            normals = _vertex_normals(part.vertices, part.faces)
+            normals = vertex_normals(part.vertices, part.faces)
             material = pyrender.MetallicRoughnessMaterial(
                 baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0, roughnessFactor=0.8,
                 alphaMode="OPAQUE", doubleSided=True,
@@ -255,14 +256,3 @@ def _depth_range(instances):
         z = transform(np.asarray(pose, dtype=float), model.center[None])[0, 2]
         near, far = min(near, z - model.radius), max(far, z + model.radius)
     return max(0.5 * near, 1e-3), max(2.0 * far, 0.1)
-
-
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V,3)."""
-    face_normals = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                            vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    normals = np.zeros_like(vertices)
-    for i in range(3):
-        np.add.at(normals, faces[:, i], face_normals)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
