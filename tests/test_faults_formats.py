@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from conftest import LMO, asset
+from disks import SmallDisk
 from kpgen.datasets.bop_import import frame_sample, scan_split
 from kpgen.datasets.inspect import info, show
 from kpgen.datasets.shards import (
@@ -158,29 +159,6 @@ def wait_for(condition, process: subprocess.Popen, what: str, timeout: float = 1
         assert process.poll() is None, f"the command ended before {what}: {process.communicate()}"
         assert time.time() < deadline, f"no {what} after {timeout} s"
         time.sleep(0.005)
-
-
-class SmallDisk:
-    """A tmpfs of ``size`` mounted at ``folder`` (root only), grown by `grow`, always unmounted."""
-
-    def __init__(self, folder: Path, size: str):
-        if os.geteuid() != 0:
-            pytest.skip("mounting a small tmpfs to fill the disk needs root")
-        folder.mkdir(parents=True, exist_ok=True)
-        mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
-                                 capture_output=True, text=True)
-        if mounted.returncode != 0:
-            pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
-        self.folder = folder
-
-    def grow(self, size: str):
-        subprocess.run(["mount", "-o", f"remount,size={size}", str(self.folder)], check=True)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        subprocess.run(["umount", str(self.folder)], check=True)
 
 
 # ---------------------------------------------------------------------------- fixtures

@@ -15,12 +15,12 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from conftest import SHARED_MESHES, asset
+from disks import SmallDisk, fill
 
 NUM_SCENES, SHARD_SIZE = 8, 2
 SCENES_TOML = ("intrinsics = [286.2, 286.8, 161.6, 120.5, 320, 240]\n"
@@ -332,31 +332,9 @@ def test_a_job_with_other_settings_is_refused_before_it_writes(fresh_library, re
 
 # ---------------------------------------------------------------------------- disk full
 
-@contextmanager
-def small_disk(folder: Path, size: str):
-    """A tmpfs of ``size`` mounted at ``folder`` (root only); `grow` gives it room again."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs to fill the disk needs root")
-    folder.mkdir(parents=True, exist_ok=True)
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
-                             capture_output=True, text=True)
-    if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
-    try:
-        yield lambda: subprocess.run(["mount", "-o", "remount,size=256m", str(folder)], check=True)
-    finally:
-        subprocess.run(["umount", "-l", str(folder)], check=False)
-
-
-def fill(folder: Path, leave: int):
-    """Fill the file system of ``folder`` until ``leave`` bytes are free."""
-    free = shutil.disk_usage(folder).free
-    (folder / "filler").write_bytes(b"\0" * max(0, free - leave))
-
-
 def test_select_on_a_full_disk_keeps_the_files_there_before(fresh_library, tmp_path):
     mesh = fresh_library / "box.glb"
-    with small_disk(tmp_path / "disk", "1m") as grow:
+    with SmallDisk(tmp_path / "disk", "1m") as disk:
         out = tmp_path / "disk"
         first = run(kpgen_command("select", "--mesh", mesh, "--out", out, *QUICK_SELECT, "--seed", 1))
         assert first.returncode == 0, first.stderr
@@ -369,14 +347,14 @@ def test_select_on_a_full_disk_keeps_the_files_there_before(fresh_library, tmp_p
         assert temporaries(out) == []
         assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != "filler"} == \
             {k: v for k, v in before.items()}
-        grow()
+        disk.grow()
         again = run(kpgen_command("select", "--mesh", mesh, "--out", out, *QUICK_SELECT, "--seed", 2))
         assert again.returncode == 0, again.stderr
         assert json.loads((out / "box_keypoints.json").read_text())["settings"]["seed"] == 2
 
 
 def test_generate_on_a_full_disk_names_the_shard_and_continues(named_library, references, tmp_path):
-    with small_disk(tmp_path / "disk", "4m") as grow:
+    with SmallDisk(tmp_path / "disk", "4m") as disk:
         fill(tmp_path / "disk", leave=400_000)  # room for a shard or so of 320x240 scenes
         out = tmp_path / "disk" / "ds"
         full = run(generate_command(named_library, out))
@@ -386,7 +364,7 @@ def test_generate_on_a_full_disk_names_the_shard_and_continues(named_library, re
         assert temporaries(out) == []
         kept = listed(out)
         assert all((out / s["file"]).is_file() for s in kept)
-        grow()
+        disk.grow()
         assert_resumes_to(generate_command(named_library, out), out, references["named"][0])
 
 

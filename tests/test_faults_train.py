@@ -30,6 +30,7 @@ from kpgen.model import metrics
 from kpgen.model.checkpoint import load_checkpoint
 from kpgen.model.evaluate import frame_ids
 from kpgen.model.train import train
+from disks import SmallDisk, fill
 from meshes import example_library, scene_dataset
 from test_train import TINY_CAMERA, digest, quick
 
@@ -295,28 +296,8 @@ def test_eval_stops_cleanly_and_leaves_the_previous_report(long_data, checkpoint
 @pytest.fixture
 def small_disk(tmp_path):
     """A 4 MiB tmpfs (root only), unmounted afterwards."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs to fill needs root")
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)], capture_output=True,
-                             text=True)
-    if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
-    try:
-        yield disk
-    finally:
-        if subprocess.run(["umount", str(disk)], capture_output=True).returncode != 0:
-            subprocess.run(["umount", "-l", str(disk)], capture_output=True)
-
-
-def fill(disk: Path, leave: int, name: str = "filler") -> Path:
-    """A file that leaves about ``leave`` bytes of ``disk`` free."""
-    filler = disk / name
-    free = shutil.disk_usage(disk).free
-    with open(filler, "wb") as handle:
-        handle.write(b"\0" * max(0, free - leave))
-    return filler
+    with SmallDisk(tmp_path / "disk", "4m") as disk:
+        yield disk.folder
 
 
 def bop_rows(folder: Path) -> list:
