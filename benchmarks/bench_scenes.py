@@ -45,17 +45,16 @@ def write_library(folder: Path) -> Path:
 
 def per_stage(library: Path, cache: Path, count: int) -> dict:
     from kpgen.datasets.generate import sample_seed
-    from kpgen.datasets.library import library_entries, read_library
+    from kpgen.datasets.library import library_records, read_library
     from kpgen.datasets.shards import ShardWriter
     from kpgen.datasets.synth import make_assets, render_sample, settings_from_dict
-    from kpgen.mesh import load_model
     from kpgen.render.renderer import shared_renderer
     from kpgen.timing import StageTimer
 
     settings = settings_from_dict(CONFIG)
     renderer = shared_renderer()
-    entries = library_entries(read_library(library), 8, renderer, cache_dir=cache)
-    models = {o["id"]: load_model(o["mesh"], units=o["units"], name=o["name"]) for o in entries}
+    records = library_records(read_library(library), 8, renderer, cache_dir=cache)
+    models = {record.id: record.model() for record in records}
     assets = make_assets(models, settings, 0)
     for i in range(3):  # warm-up: uploads every model once
         render_sample(renderer, assets, settings, sample_seed(0, 10_000 + i))

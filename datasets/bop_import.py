@@ -418,16 +418,16 @@ def from_bop(bop_dir, split: str, out_dir, renderer, scenes=None, shard_size: in
     # Imported once the input is known to be sound (they take a second): meshes, SIFT-FPS;
     # not broken off by a stop signal (an interrupted import of open3d makes the process exit 1).
     with signals_held():
-        from kpgen.datasets.library import LibraryObject, library_entries
-        from kpgen.mesh import load_model
+        from kpgen.datasets.library import LibraryObject, library_records
 
     notes = list(scan.notes)
     library = [LibraryObject(i, f"obj_{i:06d}", mesh, units="mm", symmetric=scan.symmetric[i])
                for i, mesh in scan.present.items()]
     base = _manifest_base(bop_dir, split, scan, shard_size, n_keypoints, visib_tolerance_mm)
     old = _previous_run(out_dir, base)  # before the (slow) library, so a wrong folder fails fast
-    base["objects"] = library_entries(library, n_keypoints, renderer) if library else []
-    models = {o.id: load_model(o.mesh, units="mm", name=o.name) for o in library}
+    records = library_records(library, n_keypoints, renderer)
+    base["objects"] = [record.to_json() for record in records]
+    models = {record.id: record.model() for record in records}
     done = _resumable_shards(out_dir, old, base["objects"], notes)
     write_manifest(out_dir, dict(base, shards=done))
     job = _Conversion(out_dir, base, models, renderer, visib_tolerance_mm, progress, len(scan.frames))

@@ -20,10 +20,9 @@ import numpy as np
 
 from kpgen.errors import InputError
 from kpgen.signals import raise_pending_stop
-from kpgen.mesh import load_model
 from kpgen.render.renderer import shared_renderer
 from kpgen.workers import WorkerPool
-from kpgen.datasets.library import library_entries, read_library
+from kpgen.datasets.library import library_records, read_library
 from kpgen.datasets.shards import (FORMAT, FORMAT_VERSION, MANIFEST, ShardWriter, locked_manifest,
                                    shard_name, write_manifest)
 from kpgen.datasets.synth import SceneSettings, make_assets, render_sample, settings_dict
@@ -79,7 +78,7 @@ def _check_same_dataset(manifest: dict, header: dict, out: Path):
 
 
 def open_dataset(job: Job, notify=None) -> tuple:
-    """(objects, files of the shards already complete): create the manifest, or check that
+    """(object records, files of the shards already complete): create the manifest, or check that
     the one there was made with the same settings and library.
 
     All under the manifest lock: the settings are checked before any keypoints are selected,
@@ -89,9 +88,9 @@ def open_dataset(job: Job, notify=None) -> tuple:
         if manifest is not None:
             _check_same_dataset(manifest, dataset_header(job, None), job.out)
         (job.out / (MANIFEST + ".tmp")).unlink(missing_ok=True)  # left by a job killed mid-write
-        objects = library_entries(read_library(job.library), job.n_keypoints, shared_renderer(job.gl),
+        objects = library_records(read_library(job.library), job.n_keypoints, shared_renderer(job.gl),
                                   cache_dir=job.out / "keypoints", notify=notify)
-        header = dataset_header(job, objects)
+        header = dataset_header(job, [record.to_json() for record in objects])
         if manifest is None:
             write_manifest(job.out, dict(header, shards=[]))
             return objects, set()
@@ -146,7 +145,7 @@ def _start_worker(objects: list, settings: SceneSettings, seed: int, gl: str, th
     global _context
     if threads:
         os.environ["LP_NUM_THREADS"] = str(threads)
-    models = {o["id"]: load_model(o["mesh"], units=o["units"], name=o["name"]) for o in objects}
+    models = {record.id: record.model() for record in objects}
     _context = (shared_renderer(gl), make_assets(models, settings, seed), settings)
 
 

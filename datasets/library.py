@@ -27,6 +27,7 @@ from kpgen.errors import InputError
 from kpgen.keypoint_io import read_points
 from kpgen.keypoint_job import JobSettings, run_job, write_result
 from kpgen.mesh import find_meshes, load_model
+from kpgen.objects import ObjectRecord
 
 
 @dataclass(frozen=True)
@@ -132,14 +133,13 @@ def existing_keypoints(obj: LibraryObject, model, n: int, folders=()) -> tuple:
     return None, f"no {names} with its _keypoints.json in {places}"
 
 
-def library_entries(objects, n_keypoints: int, renderer, cache_dir=None, notify=None) -> list:
-    """Manifest entries (id, name, mesh, mesh_sha256, units, diameter, keypoints, center,
-    corners, symmetric) for ``objects``; missing keypoints are computed with SIFT-FPS on
-    ``renderer`` and, with ``cache_dir``, written there and read back, so the entry holds
-    exactly what the files hold. ``notify(line)`` hears which keypoint files each object
-    uses, or why it selects anew."""
+def library_records(objects, n_keypoints: int, renderer, cache_dir=None, notify=None) -> list:
+    """The `ObjectRecord` of each of ``objects`` (the manifest stores their JSON); missing
+    keypoints are computed with SIFT-FPS on ``renderer`` and, with ``cache_dir``, written
+    there and read back, so the record holds exactly what the files hold. ``notify(line)``
+    hears which keypoint files each object uses, or why it selects anew."""
     notify = notify or (lambda line: None)
-    entries = []
+    records = []
     for obj in objects:
         model = load_model(obj.mesh, units=obj.units, name=obj.name)
         keypoints, source = existing_keypoints(obj, model, n_keypoints, [cache_dir] if cache_dir else [])
@@ -153,10 +153,7 @@ def library_entries(objects, n_keypoints: int, renderer, cache_dir=None, notify=
                 keypoints, source = existing_keypoints(obj, model, n_keypoints, [cache_dir])
         else:
             notify(f"{obj.name}: keypoints from {source}")
-        entries.append({
-            "id": obj.id, "name": obj.name, "mesh": str(obj.mesh), "mesh_sha256": model.mesh_hash,
-            "units": model.units, "diameter": model.diameter, "symmetric": obj.symmetric,
-            "keypoints": np.asarray(keypoints).tolist(), "center": model.center.tolist(),
-            "corners": model.corners.tolist(),
-        })
-    return entries
+        records.append(ObjectRecord(obj.id, obj.name, str(obj.mesh), model.mesh_hash, model.units, model.diameter,
+                                    obj.symmetric, np.asarray(keypoints, dtype=np.float64), model.center,
+                                    model.corners))
+    return records

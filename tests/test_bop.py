@@ -13,7 +13,7 @@ from kpgen.datasets.bop import bop_bbox, shard_box
 from kpgen.datasets.bop_export import export_bop
 from kpgen.datasets.bop_import import from_bop
 from kpgen.datasets.ply import write_model_ply
-from kpgen.datasets.library import LibraryObject, library_entries
+from kpgen.datasets.library import LibraryObject, library_records
 from kpgen.datasets.shards import (
     FORMAT, FORMAT_VERSION, Dataset, Sample, depth_to_mm, shard_name, write_manifest, write_shard,
 )
@@ -30,7 +30,7 @@ W, H = 640, 480
 
 def precreate_keypoints(mesh_path, units, name):
     """Keypoint files next to ``mesh_path`` that `existing_keypoints` accepts (the mesh's hash
-    in the JSON record), so that `library_entries` does not run SIFT-FPS; the corners serve
+    in the JSON record), so that `library_records` does not run SIFT-FPS; the corners serve
     as the 8 keypoints. Returns them."""
     model = load_model(mesh_path, units=units, name=name)
     folder = mesh_path.parent
@@ -179,7 +179,7 @@ def round_trip(tmp_path_factory, renderer):
                LibraryObject(2, "box_b", paths[2], units="m", symmetric=True)]
     for obj in library:
         precreate_keypoints(obj.mesh, "m", obj.name)
-    objects = library_entries(library, 8, renderer)
+    objects = [record.to_json() for record in library_records(library, 8, renderer)]
     models = {o.id: load_model(o.mesh, units="m", name=o.name) for o in library}
     samples = []
     for seed, frame in enumerate(poses()):
