@@ -175,9 +175,9 @@ def _search_by_block(coords, start, origin, block, nbu, nbv, queries, k, camera,
 
     Queries with 3 columns are camera-frame points (3D distance, projected with ``camera`` =
     fx, fy, cx, cy); with 2 columns, pixel positions (image-plane distance). Module docstring:
-    the method and its bound. One compiled loop nest on purpose (78 lines): split into
-    functions, numba would pass the gathered blocks between them on every query block, the
-    pipeline's hottest path.
+    the method and its bound. One compiled loop nest on purpose (78 lines): the state of a
+    query block (its gathered candidates, their bounds, the retries) lives in its locals, and
+    split into helpers it would be passed between them.
     """
     n_queries, dims = queries.shape
     in_3d = dims == 3
