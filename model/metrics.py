@@ -21,26 +21,28 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from kpgen.geometry import to_homogeneous, transform
+
 AUC_MAX_THRESHOLD = 0.1  # m
 BOP_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 
 
-def transform(points, R, t) -> np.ndarray:
-    """Points (M,3) moved by the pose: (M,3) = points @ R.T + t, float64."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    return p @ np.asarray(R, dtype=np.float64).reshape(3, 3).T + np.asarray(t, dtype=np.float64).reshape(3)
+def _posed(R, t, points) -> np.ndarray:
+    """Points (M,3) moved by the pose (R, t), float64 (`kpgen.geometry.transform`)."""
+    pose = to_homogeneous(np.asarray(R, dtype=np.float64).reshape(3, 3), np.asarray(t, dtype=np.float64))
+    return transform(pose, np.asarray(points, dtype=np.float64).reshape(-1, 3))
 
 
 def add(R_est, t_est, R_gt, t_gt, points) -> float:
     """ADD (m): mean distance between the model points (M,3) in the two poses."""
-    return float(np.linalg.norm(transform(points, R_est, t_est) - transform(points, R_gt, t_gt), axis=1).mean())
+    return float(np.linalg.norm(_posed(R_est, t_est, points) - _posed(R_gt, t_gt, points), axis=1).mean())
 
 
 def adds(R_est, t_est, R_gt, t_gt, points, from_gt: bool = False) -> float:
     """ADD-S (m): mean over the model points (M,3) in the estimated pose of the distance to the
     nearest model point in the ground-truth pose (``from_gt``: from each ground-truth point to
     the nearest estimated one). Exact nearest neighbours; ADD-S <= ADD always."""
-    est, gt = transform(points, R_est, t_est), transform(points, R_gt, t_gt)
+    est, gt = _posed(R_est, t_est, points), _posed(R_gt, t_gt, points)
     if from_gt:
         est, gt = gt, est
     dist, _ = cKDTree(gt).query(est, k=1)

@@ -9,10 +9,11 @@ from scipy.spatial.transform import Rotation
 
 from conftest import SHARED_MESHES, asset
 from kpgen.model import voting
+from kpgen.geometry import to_homogeneous, transform
 from kpgen.model.fitting import fit_rigid, pose_from_keypoints, rotation_error_deg
 from kpgen.model.metrics import (accuracy_by_visibility, accuracy_threshold_plot, accuracy_under, add, add_01d,
                                  add_or_adds, adds, auc, keypoint_error, per_object_table, read_bop_csv,
-                                 transform, write_bop_csv)
+                                 write_bop_csv)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -167,7 +168,7 @@ def test_least_squares_recovers_random_poses_exactly():
     for _ in range(50):
         model = rng.normal(0, 0.05, (9, 3))
         R, t = random_pose(rng)
-        R_est, t_est = fit_rigid(model, transform(model, R, t))
+        R_est, t_est = fit_rigid(model, transform(to_homogeneous(R, t), model))
         assert np.abs(R_est - R).max() < 1e-10 and np.abs(t_est - t).max() < 1e-10
         assert np.linalg.det(R_est) == pytest.approx(1.0, abs=1e-12)
 
@@ -195,7 +196,7 @@ def test_least_squares_degrades_gracefully_with_noise():
         errs = []
         for _ in range(200):
             R, t = random_pose(rng)
-            obs = transform(model, R, t) + rng.normal(0, s, model.shape)
+            obs = transform(to_homogeneous(R, t), model) + rng.normal(0, s, model.shape)
             R_est, t_est = fit_rigid(model, obs)
             errs.append(add(R_est, t_est, R, t, model))
         mean_err.append(np.mean(errs))
@@ -208,7 +209,7 @@ def test_pose_from_keypoints_uses_centre_last_and_weights():
     rng = np.random.default_rng(11)
     kps, ctr = rng.normal(0, 0.05, (8, 3)), np.zeros(3)
     R, t = random_pose(rng)
-    voted = transform(np.vstack([kps, ctr]), R, t)
+    voted = transform(to_homogeneous(R, t), np.vstack([kps, ctr]))
     voted[2] = np.nan  # a keypoint without votes is skipped
     R_est, t_est = pose_from_keypoints(kps, ctr, voted)
     assert rotation_error_deg(R_est, R) < 1e-6 and np.abs(t_est - t).max() < 1e-10
@@ -331,10 +332,10 @@ def test_oracle_pipeline_reaches_sub_millimetre_add():
     per = 2048
     for i in range(3):
         R, t = Rotation.random(random_state=rng).as_matrix(), np.array([0.15 * (i - 1), 0.0, 0.8])
-        p = transform(surface[i * per:(i + 1) * per], R, t)
+        p = transform(to_homogeneous(R, t), surface[i * per:(i + 1) * per])
         all_pts.append(p)
-        all_kp.append(transform(kps, R, t)[:, None] - p[None])
-        all_ctr.append(transform(ctr, R, t) - p)
+        all_kp.append(transform(to_homogeneous(R, t), kps)[:, None] - p[None])
+        all_ctr.append(transform(to_homogeneous(R, t), ctr) - p)
         poses.append((R, t))
     pts = torch.from_numpy(np.concatenate(all_pts)).float()
     kp_off = torch.from_numpy(np.concatenate(all_kp, 1)).float()
@@ -345,7 +346,7 @@ def test_oracle_pipeline_reaches_sub_millimetre_add():
     batched = voting.vote_instances(pts, kp_off, ctr_off, masks)
     for i, (R, t) in enumerate(poses):
         voted = voting.vote_keypoints(pts, kp_off, ctr_off, masks[i])
-        assert keypoint_error(voted[:8], transform(kps, R, t)) < 2e-4
+        assert keypoint_error(voted[:8], transform(to_homogeneous(R, t), kps)) < 2e-4
         np.testing.assert_allclose(batched[i].numpy(), voted.numpy(), atol=1e-6)
         R_est, t_est = pose_from_keypoints(kps, ctr, voted)
         assert add(R_est, t_est, R, t, model) < 0.001
@@ -387,7 +388,7 @@ def test_icp_improves_a_perturbed_pose(with_normals):
     model_pts, faces = mesh.sample(4000, return_index=True)
     normals = mesh.face_normals[faces] if with_normals else None
     R, t = Rotation.random(random_state=rng).as_matrix(), np.array([0.05, -0.02, 0.7])
-    observed = transform(surface, R, t)
+    observed = transform(to_homogeneous(R, t), surface)
     dR = Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
     R0, t0 = dR @ R, t + [0.003, -0.002, 0.002]
     before = add(R0, t0, R, t, model_pts)
