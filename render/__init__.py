@@ -1,1 +1,1 @@
-"""Viewpoint sampling and offscreen rendering (pyrender over EGL or OSMesa)."""
+"""Offscreen rendering (pyrender over EGL or OSMesa): the renderer, shading, silhouettes."""
