@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import LMO, SHARED_MESHES, asset
-from kpgen.datasets.bop import bop_bbox, shard_box
+from kpgen.datasets.bop import bop_bbox, load_camera, shard_box
 from kpgen.datasets.bop_export import export_bop
 from kpgen.datasets.bop_import import from_bop
 from kpgen.datasets.ply import write_model_ply
@@ -230,6 +230,14 @@ def test_interrupted_conversion_resumes_to_the_same_bytes(round_trip, renderer, 
     summary = from_bop(round_trip["bop"], "test", out, shard_size=1, renderer=renderer)
     assert (summary["shards_resumed"], summary["shards_written"]) == (2, 1)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == files
+
+
+def test_camera_files_read_as_linemod_and_round_trip(round_trip):
+    real = load_camera(asset(LMO / "camera.json"))  # LM-O's Kinect, as LineMOD publishes it
+    assert np.allclose(real["K"], LINEMOD_K, atol=1e-9) and (real["width"], real["height"]) == (640, 480)
+    exported = load_camera(round_trip["bop"] / "camera.json")
+    assert np.array_equal(exported["K"].astype(np.float32), round_trip["original"][0].K)
+    assert exported["depth_scale"] == 1.0
 
 
 def test_exported_gt_info_and_masks_are_exact(round_trip, renderer):
