@@ -26,7 +26,7 @@ import numpy as np
 
 from kpgen.errors import InputError, Interrupted
 from kpgen.io import staged_outputs
-from kpgen.signals import signal_of
+from kpgen.signals import raise_pending_stop, signal_of
 from kpgen.objects import check_same_library, records_from_json
 from kpgen.datasets.shards import Dataset
 from kpgen.model import metrics
@@ -90,6 +90,7 @@ def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, options=None, progress
     frames, records = [], []
     try:
         for index, frame in enumerate(frame_ids(dataset)):
+            raise_pending_stop()
             sample = read_sample(dataset, index, skip=("depth",))  # the sensor depth is no input
             source = "{} sample {}".format(*shard_of(dataset, index))
             start = time.perf_counter()
@@ -130,6 +131,7 @@ def evaluate_csv(csv_path, dataset_dir, out_dir) -> dict:
     try:
         objects = {r.id: r for r in library(dataset)}
         for index, frame in enumerate(frame_ids(dataset)):
+            raise_pending_stop()
             sample = read_sample(dataset, index)
             estimates = [{**{k: v for k, v in r.items() if k != "line"}, "voted": None}
                          for r in by_frame.pop(frame, [])]

@@ -30,7 +30,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from kpgen.errors import InputError, Interrupted, KpgenError
-from kpgen.signals import signal_of, signals_held
+from kpgen.signals import raise_pending_stop, signal_of, signals_held
 from kpgen.objects import check_same_library, records_from_json
 from kpgen.datasets.augment import AugmentConfig
 from kpgen.datasets.ffb6d_input import FFB6DDataset, collate, describe_bad
@@ -255,6 +255,7 @@ class Trainer:
         self.model.train()
         for batch in _loader(self.train_set, order[done_in_epoch * self.config.batch_size:], self.config,
                              self.ctx.device):
+            raise_pending_stop()
             self._step(_good(batch, self.config.skip_bad, self.skipped))
             bar.update(1)
             if self.figures:
