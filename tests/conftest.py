@@ -29,3 +29,16 @@ def renderer():
     from kpgen.render.renderer import shared_renderer
 
     return shared_renderer()
+
+
+def mirror(source: Path, target: Path) -> Path:
+    """``source`` rebuilt under ``target`` from folders and symlinks to its files (the shared
+    assets stay untouched: a test replaces a link, never the file behind it)."""
+    for path in sorted(source.rglob("*")):
+        copy = target / path.relative_to(source)
+        if path.is_dir():
+            copy.mkdir(parents=True, exist_ok=True)
+        else:
+            copy.parent.mkdir(parents=True, exist_ok=True)
+            copy.symlink_to(path)
+    return target

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import LMO, SHARED_MESHES, asset
+from conftest import LMO, SHARED_MESHES, asset, mirror
 from kpgen.datasets.bop import bop_bbox, load_camera, shard_box
 from kpgen.datasets.bop_export import export_bop
 from kpgen.datasets.bop_import import from_bop
@@ -47,19 +47,12 @@ def lmo(tmp_path_factory, renderer):
     """from_bop on a mirror of the LM-O slice made of symlinks to the shared files (read-only
     there), with keypoint files pre-created next to the model links."""
     source = asset(LMO)
-    mirror = tmp_path_factory.mktemp("lmo") / "bop_lmo_mini"
-    for path in sorted(source.rglob("*")):
-        target = mirror / path.relative_to(source)
-        if path.is_dir():
-            target.mkdir(parents=True, exist_ok=True)
-        else:
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.symlink_to(path)
-    keypoints = {i: precreate_keypoints(mirror / "models" / f"obj_{i:06d}.ply", "mm", f"obj_{i:06d}")
+    linked = mirror(source, tmp_path_factory.mktemp("lmo") / "bop_lmo_mini")
+    keypoints = {i: precreate_keypoints(linked / "models" / f"obj_{i:06d}.ply", "mm", f"obj_{i:06d}")
                  for i in (1, 5, 9)}
-    out = mirror.parent / "dataset"
+    out = linked.parent / "dataset"
     calls = []
-    summary = from_bop(mirror, "test", out, renderer=renderer, progress=lambda *a: calls.append(a))
+    summary = from_bop(linked, "test", out, renderer=renderer, progress=lambda *a: calls.append(a))
     assert calls == [(1, 1)]
     return {"summary": summary, "dataset": Dataset(out), "keypoints": keypoints}
 

@@ -24,7 +24,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import LMO, asset
+from conftest import LMO, asset, mirror
 from disks import SmallDisk
 from kpgen.datasets.bop_import import frame_sample, scan_split
 from kpgen.datasets.inspect import info, show
@@ -118,19 +118,6 @@ def listed_shards_intact(out: Path) -> list:
     for entry in manifest["shards"]:
         assert sha256_file(out / entry["file"]) == entry["sha256"], entry
     return manifest["shards"]
-
-
-def mirror(source: Path, target: Path) -> Path:
-    """``source`` rebuilt under ``target`` from folders and symlinks to its files (the shared
-    assets stay untouched: a test replaces a link, never the file behind it)."""
-    for path in sorted(source.rglob("*")):
-        copy = target / path.relative_to(source)
-        if path.is_dir():
-            copy.mkdir(parents=True, exist_ok=True)
-        else:
-            copy.parent.mkdir(parents=True, exist_ok=True)
-            copy.symlink_to(path)
-    return target
 
 
 def lmo_mirror(target: Path, scenes: int = 1) -> Path:
@@ -570,6 +557,26 @@ def read_everything(folder: Path):
         show(folder, 0)
 
 
+def outcome_of(call, unexpected: list, label: str) -> str:
+    """Run ``call``: "read", "InputError", or the name of any other exception, which is also
+    noted in ``unexpected`` (what the fuzz tests look for)."""
+    try:
+        call()
+    except InputError:
+        return "InputError"
+    except Exception as error:
+        unexpected.append(f"{label}: {type(error).__name__}: {error}")
+        return type(error).__name__
+    return "read"
+
+
+def read_all(reader: ShardReader):
+    for i in range(len(reader)):
+        reader.read(i)
+    reader.column("obj_id")
+    reader.column("visib_fract")
+
+
 def fuzz_raw_shards(path: Path, data: bytes, seed: int, count: int, pipe):
     """(In a child process.) ``count`` damaged copies of a shard read with no checksum to
     compare against; sends back a tally and the first unexpected exceptions."""
@@ -578,16 +585,7 @@ def fuzz_raw_shards(path: Path, data: bytes, seed: int, count: int, pipe):
         path.write_bytes(damaged)
         reader = ShardReader(path)
         try:
-            for i in range(len(reader)):
-                reader.read(i)
-            reader.column("obj_id")
-            reader.column("visib_fract")
-            outcome = "read"
-        except InputError:
-            outcome = "InputError"
-        except Exception as error:  # what the test is looking for
-            outcome = type(error).__name__
-            unexpected.append(f"case {case} ({kind}): {type(error).__name__}: {error}")
+            outcome = outcome_of(lambda: read_all(reader), unexpected, f"case {case} ({kind})")
         finally:
             reader.close()
         tally[outcome] = tally.get(outcome, 0) + 1
@@ -669,14 +667,7 @@ def test_fuzz_bop_readers(lmo, tmp_path, renderer, capfd):
             variants += list(mutated_json(original, 20 + seed, count))
         for case, (kind, damaged) in enumerate(variants):
             replace(link, damaged)
-            try:
-                convert()
-                outcome = "read"
-            except InputError:
-                outcome = "InputError"
-            except Exception as error:  # what the test is looking for
-                outcome = type(error).__name__
-                unexpected.append(f"{name} case {case} ({kind}): {type(error).__name__}: {error}")
+            outcome = outcome_of(convert, unexpected, f"{name} case {case} ({kind})")
             key = (name, outcome)
             tally[key] = tally.get(key, 0) + 1
         replace(link, original)
