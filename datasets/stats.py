@@ -1,8 +1,8 @@
 """Scene statistics of a dataset of shards, and how far they are from another dataset's.
 
 Per instance: visible fraction, distance, in-plane rotation, visible box size; per frame:
-instances, depth-hole fraction and, for synthetic table scenes, the camera elevation over the
-table. Each distribution gets a histogram on fixed bin edges (`BINS`) and quantiles; two
+instances, depth-hole fraction and the camera elevation over the support plane (replayed for
+synthetic table scenes, else estimated from the depth: `plane_elevation_deg`). Each distribution gets a histogram on fixed bin edges (`BINS`) and quantiles; two
 datasets' distributions are compared with the Wasserstein-1 distance and the two-sample
 Kolmogorov-Smirnov statistic. The shards are streamed: per-instance arrays and per-frame
 scalars only, the depth image one sample at a time.
@@ -15,7 +15,8 @@ import numpy as np
 from scipy.stats import ks_2samp, wasserstein_distance
 
 from kpgen.errors import InputError
-from kpgen.datasets.shards import IMAGE_FIELDS, Dataset
+from kpgen.geometry import backproject_pixels
+from kpgen.datasets.shards import IMAGE_FIELDS, Dataset, mm_to_depth
 
 # Fixed bin edges of each distribution (values outside them are counted as "below"/"above").
 BINS = {
@@ -32,6 +33,12 @@ UNITS = {"visib_fract": "", "instances_per_frame": "", "distance_m": "m", "inpla
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 VISIBLE_BELOW = (0.9, 0.5, 0.2)
 POSE_MATCH_M = 1e-5  # replayed and stored poses agree to float32 rounding
+# The support plane estimated from the depth (`plane_elevation_deg`).
+PLANE_POINTS = 4000  # back-projected pixels at most
+PLANE_TRIALS = 256  # RANSAC 3-point planes
+PLANE_TOLERANCE = 0.01  # inlier distance, share of the median depth (1 cm at 1 m)
+PLANE_MIN_SHARE = 0.3  # of the points on the plane for it to count
+PLANE_MIN_POINTS = 200
 
 
 def distance_m(pose: np.ndarray) -> np.ndarray:
@@ -68,6 +75,43 @@ def elevation_deg(camera_from_world: np.ndarray) -> float:
     """4x4 world-to-camera transform of a scene whose support plane is world z = 0, facing +z
     -> the elevation of the optical axis over that plane, degrees (90 = looking straight down)."""
     return float(np.degrees(np.arcsin(np.clip(-camera_from_world[2, 2], -1.0, 1.0))))
+
+
+def plane_elevation_deg(depth_m: np.ndarray, K: np.ndarray, keep: np.ndarray, seed: int = 0) -> float | None:
+    """Elevation (degrees, 90 = looking straight down) of the camera over the dominant plane of
+    the (H,W) float depth (m, 0 = no reading) at the (H,W) bool pixels ``keep`` (those of no
+    instance), with intrinsics K (3,3); None when the plane is not clear.
+
+    At most PLANE_POINTS of the pixels are back-projected; a seeded RANSAC over PLANE_TRIALS
+    3-point planes keeps the one with the most points within PLANE_TOLERANCE of the median
+    depth, least squares (the smallest principal axis) refines it on those inliers twice. The
+    plane is clear when it holds PLANE_MIN_SHARE of at least PLANE_MIN_POINTS points. The
+    elevation is the angle between the optical axis and the plane: arcsin |n_z|.
+    """
+    rows, cols = np.nonzero(keep & (depth_m > 0))
+    if rows.size < PLANE_MIN_POINTS:
+        return None
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(rows.size, min(rows.size, PLANE_POINTS), replace=False)
+    points = backproject_pixels(depth_m, K, rows[pick], cols[pick])
+    tolerance = PLANE_TOLERANCE * float(np.median(points[:, 2]))
+    a, b, c = (points[rng.integers(0, len(points), PLANE_TRIALS)] for _ in range(3))
+    normals = np.cross(b - a, c - a)
+    lengths = np.linalg.norm(normals, axis=1)
+    normals, a = normals[lengths > 0] / lengths[lengths > 0, None], a[lengths > 0]
+    support = (np.abs((points[None] - a[:, None]) @ normals[..., None])[..., 0] < tolerance).sum(axis=1)
+    best = int(np.argmax(support))
+    normal, origin = normals[best], a[best]
+    for _ in range(2):
+        inliers = points[np.abs((points - origin) @ normal) < tolerance]
+        if len(inliers) < 3:
+            return None
+        origin = inliers.mean(axis=0)
+        normal = np.linalg.svd(inliers - origin, full_matrices=False)[2][-1]
+    share = np.mean(np.abs((points - origin) @ normal) < tolerance)
+    if share < PLANE_MIN_SHARE or len(inliers) < PLANE_MIN_POINTS:
+        return None
+    return float(np.degrees(np.arcsin(min(1.0, abs(normal[2])))))
 
 
 def summary(values: np.ndarray, edges: np.ndarray) -> dict:
@@ -135,14 +179,29 @@ def scene_values(folder) -> SceneValues:
         found.values["instances_per_frame"].append(valid.sum(axis=1))
         for i, count in zip(*np.unique(obj_id[valid], return_counts=True)):
             found.objects[int(i)] = found.objects.get(int(i), 0) + int(count)
-    skip = tuple(name for name in IMAGE_FIELDS if name != "depth")
-    found.values["hole_fraction"] = [[hole_fraction(dataset.read(i, skip).depth) for i in range(len(dataset))]]
-    found.values["elevation_deg"], found.elevation_note = table_elevations(dataset)
+    replayed = table_elevations(dataset)
+    skip = tuple(name for name in IMAGE_FIELDS if name not in ("depth", "instance"))
+    holes, planes = [], []
+    for i in range(len(dataset)):
+        sample = dataset.read(i, skip)
+        holes.append(hole_fraction(sample.depth))
+        if replayed is None:
+            planes.append(plane_elevation_deg(mm_to_depth(sample.depth), sample.K.astype(np.float64),
+                                              sample.instance == 0, seed=i))
+    found.values["hole_fraction"] = [holes]
+    if replayed is None:
+        found.values["elevation_deg"] = [[e for e in planes if e is not None]]
+        found.elevation_note = (f"estimated from the depth: the dominant plane of the pixels of no instance "
+                                f"(seeded RANSAC, least squares); {planes.count(None)} of {len(planes)} frames "
+                                f"without a clear plane left out")
+    else:
+        found.values["elevation_deg"], found.elevation_note = replayed
     return found
 
 
-def table_elevations(dataset: Dataset) -> tuple:
-    """([per-frame elevations, degrees] or [], a note saying where they come from or why none).
+def table_elevations(dataset: Dataset) -> tuple | None:
+    """([per-frame elevations, degrees] or [], a note saying where they come from or why none);
+    None when the dataset records no support plane (not a kpgen table-scene dataset).
 
     Shards record no support plane. For `kpgen scenes generate` table scenes the layout is a
     pure function of the sample's seed, so it is drawn again (no rendering) and its camera
@@ -151,7 +210,7 @@ def table_elevations(dataset: Dataset) -> tuple:
     manifest = dataset.manifest
     settings = manifest.get("settings") or {}
     if settings.get("placement") != "table" or "seed" not in manifest:
-        return [], "unknown: the dataset records no support plane (not a kpgen table-scene dataset)"
+        return None
     from kpgen.objects import records_from_json
     from kpgen.datasets.synth import make_assets, sample_scene, settings_from_dict
 

@@ -77,7 +77,8 @@ def test_each_statistic_matches_the_hand_computed_values(known):
     assert np.allclose(found.array("hole_fraction"), HOLES)
     assert found.array("instances_per_frame").tolist() == PER_FRAME
     assert found.objects == {1: 3, 2: 3}
-    assert found.array("elevation_deg").size == 0 and found.elevation_note.startswith("unknown")
+    # frames of 48 pixels hold too few points for a plane: all left out, and said so
+    assert found.array("elevation_deg").size == 0 and "3 of 3 frames without a clear plane" in found.elevation_note
 
 
 def test_summary_rows_histograms_and_quantiles(known):
@@ -156,7 +157,11 @@ def test_real_lmo_frame_gives_its_scene_gt_info_visib_fractions(tmp_path, render
     kept = [k for k, g in enumerate(gt) if g["obj_id"] in (1, 5, 9)]
     assert np.allclose(found.array("visib_fract"), [info[k]["visib_fract"] for k in kept], atol=1e-6)
     assert np.allclose(found.array("distance_m"), [np.linalg.norm(gt[k]["cam_t_m2c"]) / 1000 for k in kept])
-    assert found.elevation_note.startswith("unknown")
+    # no recorded plane: estimated from the depth; LM-O's objects stand upright on the table
+    # (model z up), so the elevation of their z axes over the image plane is the table's
+    upright = np.median([np.degrees(np.arcsin(abs(gt[k]["cam_R_m2c"][8]))) for k in kept])
+    assert found.elevation_note.startswith("estimated from the depth")
+    assert found.array("elevation_deg") == pytest.approx([upright], abs=3.0)
 
 
 def test_table_scene_elevation_is_replayed_from_the_seed_and_refused_when_poses_differ(tmp_path, renderer):
