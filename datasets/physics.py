@@ -6,6 +6,11 @@ call, with a fixed time step and a bounded, state-determined number of steps, so
 inputs give the same bytes in every process (for one pybullet version).
 """
 
+import ctypes
+import os
+import sys
+from contextlib import contextmanager
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -24,11 +29,37 @@ FELL_BELOW_M = -0.05
 
 
 def _pybullet():
+    """The pybullet module, imported without the build-time line its C code prints on
+    import (on stderr today, on stdout in older versions), which would mix into kpgen's output."""
     try:
-        import pybullet
+        if "pybullet" in sys.modules:
+            import pybullet
+        else:
+            with _c_output_dropped((1, 2)):
+                import pybullet
     except ImportError:
         raise InputError("placement 'physics' needs pybullet (pip install pybullet)") from None
     return pybullet
+
+
+@contextmanager
+def _c_output_dropped(fds: tuple):
+    """Send file descriptors ``fds`` (1 stdout, 2 stderr) to /dev/null meanwhile: what C
+    code prints there is dropped, including what its stdio buffer still holds at the end."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(fd) for fd in fds]
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in fds:
+            os.dup2(null, fd)
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)
+        for fd, copy in zip(fds, saved):
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(null)
 
 
 def hull_points(vertices: np.ndarray) -> np.ndarray:

@@ -98,9 +98,17 @@ def test_same_start_same_bytes_in_this_and_another_process(lmo_models):
     here = np.stack(settle(models, start))
     assert np.stack(settle(models, start)).tobytes() == here.tobytes()
     other = subprocess.run([sys.executable, "-c", DETERMINISM], capture_output=True, check=True).stdout
-    assert other.endswith(here.tobytes())  # pybullet prints its build time on stdout first
+    assert other == here.tobytes()  # and nothing else: pybullet's build-time line is dropped
     models, start = _pile(lmo_models, seed=4)
     assert np.stack(settle(models, start)).tobytes() != here.tobytes()
+
+
+def test_importing_pybullet_prints_nothing():
+    # pybullet's C code prints "pybullet build time: ..." on import (stderr today, stdout in
+    # older versions), into the output of every kpgen process that places objects by physics.
+    code = "from kpgen.datasets.physics import _pybullet; p = _pybullet(); p.disconnect(p.connect(p.DIRECT))"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, check=True)
+    assert (result.stdout, result.stderr) == (b"", b"")
 
 
 def test_presets_load_and_bad_ones_are_refused():
