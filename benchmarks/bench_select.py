@@ -19,7 +19,9 @@ shading, and the whole command against a stand-in for the official FFB6D tool.
 Goals on a 2-core machine: at most 40 ms per view amortised; the 9-view ape at 0.25x the
 official tool's time.
 
-    python benchmarks/bench_select.py [--runs 3]
+    python benchmarks/bench_select.py [--runs 3] [--command-only]
+
+``--command-only`` runs part 3 alone (the whole ape command against the stand-in).
 """
 
 import argparse
@@ -165,13 +167,28 @@ def _print_row(key: str, f: dict):
             f" ({f['method']})")
 
 
+def _print_ape(ape: dict):
+    print(f"whole command, LM-O ape, 9 views: kpgen {ape['kpgen_s']:.2f} s (job {ape['kpgen_job_s']:.2f} s, "
+          f"imports {ape['kpgen_import_s']:.2f} s = {100 * ape['kpgen_import_share']:.0f}%), official stand-in "
+          f"{ape['official_s']:.2f} s (imports {ape['official_import_s']:.2f} s): ratio {ape['ratio']:.2f} (goal 0.25)")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--command-only", action="store_true",
+                        help="only the whole-command part: the 9-view ape against the official stand-in")
     parser.add_argument("--one", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         print(json.dumps(measure_one(args.one, args.runs)))
+        return
+    if args.command_only:
+        if not APE.exists():
+            sys.exit(f"bench_select: shared asset missing: {APE}")
+        ape = time_ape_commands(args.runs)
+        _print_ape(ape)
+        print(json.dumps({"benchmark": "select", "runs": args.runs, "ape_command": ape}))
         return
     missing = [str(p) for p in MESHES.values() if not p.exists()]
     missing += [str(ASSETS / "ycbv_mini/models" / n) for n in YCBV_MODELS if not (ASSETS / "ycbv_mini/models" / n).is_dir()]
@@ -193,9 +210,7 @@ def main():
     worst_per_view = max(f["ms_per_view"] for f in [*figures.values(), *textureless.values()])
     print(f"\nworst amortised time per view: {worst_per_view:.1f} ms (goal 40 ms); detection runs in a "
           "thread beside rendering, so stage times overlap")
-    print(f"whole command, LM-O ape, 9 views: kpgen {ape['kpgen_s']:.2f} s (job {ape['kpgen_job_s']:.2f} s, "
-          f"imports {ape['kpgen_import_s']:.2f} s = {100 * ape['kpgen_import_share']:.0f}%), official stand-in "
-          f"{ape['official_s']:.2f} s (imports {ape['official_import_s']:.2f} s): ratio {ape['ratio']:.2f} (goal 0.25)")
+    _print_ape(ape)
     print(json.dumps({"benchmark": "select", "runs": args.runs, "ape_command": ape,
                       "worst_ms_per_view": worst_per_view, "meshes": figures, "textureless": textureless}))
 
