@@ -9,7 +9,11 @@ segmentation pass without multisampling, whose depth and instance ids are exact 
 centres.
 """
 
+import importlib
+import importlib.util
 import os
+import sys
+import types
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,21 +55,59 @@ class Light:
 
 
 def _import_pyrender(gl: str):
-    """Import pyrender for the chosen GL platform, or raise `SetupError` with what to install."""
+    """Import pyrender's offscreen parts for the chosen GL platform (`_pyrender_offscreen`), or
+    raise `SetupError` with what to install."""
     if gl not in GL_PLATFORMS:
         raise SetupError(f"unknown GL platform {gl!r}; use one of {', '.join(GL_PLATFORMS)}")
     current = os.environ.setdefault("PYOPENGL_PLATFORM", gl)
     if current != gl:
-        import sys
-
         if "OpenGL" in sys.modules:
             raise SetupError(f"OpenGL is already loaded for {current!r} in this process; cannot switch to {gl!r}")
         os.environ["PYOPENGL_PLATFORM"] = gl
     try:
-        import pyrender
+        return _pyrender_offscreen()
     except Exception as error:
         raise SetupError(f"cannot load pyrender for {gl} ({error}); install {GL_PACKAGES[gl]}") from None
-    return pyrender
+
+
+def _pyrender_offscreen() -> types.SimpleNamespace:
+    """The pyrender classes the renderer uses, imported without pyrender's interactive viewer.
+
+    pyrender's ``__init__`` imports its ``Viewer``, and with it pyglet and imageio (about 0.1 s of
+    every start-up) that offscreen rendering never uses. Where pyrender is not loaded yet, its
+    package is made without running ``__init__`` and only the offscreen modules are imported;
+    the first access to any other name of the package (``pyrender.Viewer``, ``from pyrender
+    import Scene`` elsewhere) runs ``__init__`` then, so other code still sees all of pyrender.
+    """
+    if "pyrender" not in sys.modules:
+        spec = importlib.util.find_spec("pyrender")
+        package = importlib.util.module_from_spec(spec)
+
+        def complete(name):  # the package's module __getattr__: only names not set yet get here
+            if package.__dict__.pop("__getattr__", None) is None:
+                raise AttributeError(f"module 'pyrender' has no attribute {name!r}")
+            spec.loader.exec_module(package)
+            return getattr(package, name)
+
+        package.__getattr__ = complete
+        sys.modules["pyrender"] = package
+        try:
+            for part in _PYRENDER_PARTS:
+                importlib.import_module(f"pyrender.{part}")
+        except BaseException:
+            for name in [name for name in sys.modules if name == "pyrender" or name.startswith("pyrender.")]:
+                del sys.modules[name]
+            raise
+    pyrender = sys.modules["pyrender"]
+    return types.SimpleNamespace(
+        Scene=pyrender.scene.Scene, Node=pyrender.node.Node, Mesh=pyrender.mesh.Mesh,
+        Primitive=pyrender.primitive.Primitive, MetallicRoughnessMaterial=pyrender.material.MetallicRoughnessMaterial,
+        Texture=pyrender.texture.Texture, IntrinsicsCamera=pyrender.camera.IntrinsicsCamera,
+        OffscreenRenderer=pyrender.offscreen.OffscreenRenderer, RenderFlags=pyrender.constants.RenderFlags)
+
+
+# The pyrender modules `_pyrender_offscreen` imports (their own imports bring the rest they need).
+_PYRENDER_PARTS = ("constants", "camera", "material", "texture", "primitive", "mesh", "node", "scene", "offscreen")
 
 
 class Renderer:
@@ -223,14 +265,16 @@ class Renderer:
         return self._textures[id(part)]
 
     def _place_camera(self, instances, K, width, height):
-        """An intrinsics camera at the origin; near and far planes bracket the instances."""
+        """An intrinsics camera at the origin; near and far planes bracket the instances. One
+        camera node for the renderer's life, its intrinsics set per render."""
         znear, zfar = _depth_range(instances)
         # OpenCV puts pixel centres at integers, OpenGL at integer + 0.5.
-        camera = self._pyrender.IntrinsicsCamera(
-            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar)
-        if self._camera_node is not None:
-            self._scene.remove_node(self._camera_node)
-        self._camera_node = self._scene.add(camera, pose=np.eye(4))
+        intrinsics = dict(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar)
+        if self._camera_node is None:
+            self._camera_node = self._scene.add(self._pyrender.IntrinsicsCamera(**intrinsics), pose=np.eye(4))
+            return
+        for name, value in intrinsics.items():
+            setattr(self._camera_node.camera, name, value)
 
 
 _shared = {}

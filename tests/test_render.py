@@ -135,3 +135,34 @@ def test_rendered_lmo_objects_match_the_real_kinect_depth_of_frame_3(renderer):
         else:
             assert pixels.sum() > 1500
             assert np.median(np.abs(difference)) < 0.01, f"{model.name}: {np.median(np.abs(difference)):.4f} m"
+
+
+RENDER_WITHOUT_VIEWER = """
+import json, sys
+import numpy as np, trimesh
+from kpgen.geometry import intrinsics, to_homogeneous
+from kpgen.mesh import model_from_trimesh
+from kpgen.render.renderer import Renderer
+box = model_from_trimesh(trimesh.creation.box((0.2, 0.2, 0.2)), "box")
+with Renderer() as renderer:
+    rgb, depth = renderer.render_colour([(box, to_homogeneous(np.eye(3), [0, 0, 1.0]))],
+                                        intrinsics(100.0, 100.0, 31.5, 31.5), 64, 64)
+loaded = sorted(name for name in ("pyglet", "imageio", "pyrender.viewer") if name in sys.modules)
+import pyrender
+print(json.dumps({"centre_depth": float(depth[32, 32]), "loaded_for_rendering": loaded,
+                  "scene_is_pyrender_scene": pyrender.Scene is pyrender.scene.Scene,
+                  "viewer": pyrender.Viewer.__module__}))
+"""
+
+
+def test_rendering_loads_no_viewer_and_pyrender_stays_whole_for_others():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", RENDER_WITHOUT_VIEWER], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    seen = json.loads(done.stdout.strip().splitlines()[-1])
+    assert seen["centre_depth"] == pytest.approx(0.9, abs=1e-4)  # the front face of the box
+    assert seen["loaded_for_rendering"] == []  # pyglet and imageio are the viewer's, never rendering's
+    assert seen["scene_is_pyrender_scene"] and seen["viewer"] == "pyrender.viewer"
