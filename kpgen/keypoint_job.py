@@ -17,7 +17,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from kpgen.appearance import APPEARANCES, compose, normal_model, shading_image
-from kpgen.contact_sheet import contact_sheet
 from kpgen.degrade import Degradation, degrade
 from kpgen.detect import detect, inner_mask, make_detector
 from kpgen.errors import InputError, KpgenError
@@ -31,7 +30,6 @@ from kpgen.select import (SelectSettings, View, holdout_report, keep_more_repeat
                           real_report, select_keypoints)
 from kpgen.timing import StageTimer
 from kpgen.viewpoints import fibonacci_band, fibonacci_sphere, fill_distance, jittered, view_poses
-from kpgen.workers import WorkerPool
 
 
 # Camera positions taken from given poses are turned by up to this many degrees (uniform, random
@@ -274,6 +272,8 @@ def write_result(result: JobResult, out_dir, vis: bool = False) -> list:
         record["real_frames"] = result.report["real_frames"]
     picture = None
     if vis:
+        from kpgen.contact_sheet import contact_sheet  # only for pictures
+
         report = result.report
         title = (f"{model.name}: {len(selection.keypoints)} {record['method']} keypoints, held-out "
                  f"repeatability {report['keypoints']['mean']:.2f} vs plain FPS {report['baseline']['mean']:.2f}")
@@ -327,6 +327,8 @@ def run_batch(jobs, settings: JobSettings, out_dir, vis: bool, workers: int, mak
         for path, name in jobs:
             yield run_and_write(path, settings, name, out_dir, vis, renderer)
         return
+    from kpgen.workers import WorkerPool  # multiprocessing only for a pool
+
     with WorkerPool(workers, _start_worker, (make_renderer,)) as pool:
         futures = [pool.submit(_run_in_worker, path, settings, name, out_dir, vis) for path, name in jobs]
         for future in as_completed(futures):
