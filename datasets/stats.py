@@ -2,8 +2,9 @@
 
 Per instance: visible fraction, distance, in-plane rotation, visible box size; per frame:
 instances, depth-hole fraction and the camera elevation over the support plane (replayed for
-synthetic table scenes, else estimated from the depth: `plane_elevation_deg`). Each distribution gets a histogram on fixed bin edges (`BINS`) and quantiles; two
-datasets' distributions are compared with the Wasserstein-1 distance and the two-sample
+synthetic table scenes, else estimated from the depth: `plane_elevation_deg`). Each
+distribution gets a histogram on fixed bin edges (`BINS`) and quantiles; two datasets'
+distributions are compared with the Wasserstein-1 distance and the two-sample
 Kolmogorov-Smirnov statistic. The shards are streamed: per-instance arrays and per-frame
 scalars only, the depth image one sample at a time.
 """
@@ -99,7 +100,7 @@ def plane_elevation_deg(depth_m: np.ndarray, K: np.ndarray, keep: np.ndarray, se
     normals = np.cross(b - a, c - a)
     lengths = np.linalg.norm(normals, axis=1)
     normals, a = normals[lengths > 0] / lengths[lengths > 0, None], a[lengths > 0]
-    support = (np.abs((points[None] - a[:, None]) @ normals[..., None])[..., 0] < tolerance).sum(axis=1)
+    support = (np.abs(points @ normals.T - (a * normals).sum(axis=1)) < tolerance).sum(axis=0)
     best = int(np.argmax(support))
     normal, origin = normals[best], a[best]
     for _ in range(2):
@@ -112,6 +113,11 @@ def plane_elevation_deg(depth_m: np.ndarray, K: np.ndarray, keep: np.ndarray, se
     if share < PLANE_MIN_SHARE or len(inliers) < PLANE_MIN_POINTS:
         return None
     return float(np.degrees(np.arcsin(min(1.0, abs(normal[2])))))
+
+
+def sample_plane_elevation(sample, seed: int) -> float | None:
+    """`plane_elevation_deg` of a `Sample` (its sensor depth and K) over its pixels of no instance."""
+    return plane_elevation_deg(mm_to_depth(sample.depth), sample.K.astype(np.float64), sample.instance == 0, seed)
 
 
 def summary(values: np.ndarray, edges: np.ndarray) -> dict:
@@ -186,8 +192,7 @@ def scene_values(folder) -> SceneValues:
         sample = dataset.read(i, skip)
         holes.append(hole_fraction(sample.depth))
         if replayed is None:
-            planes.append(plane_elevation_deg(mm_to_depth(sample.depth), sample.K.astype(np.float64),
-                                              sample.instance == 0, seed=i))
+            planes.append(sample_plane_elevation(sample, seed=i))
     found.values["hole_fraction"] = [holes]
     if replayed is None:
         found.values["elevation_deg"] = [[e for e in planes if e is not None]]
