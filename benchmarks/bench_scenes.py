@@ -8,16 +8,28 @@ distractors.
    per scene over ``--scenes`` scenes) and writing (shard bytes over the same samples).
 2. The whole job with 1 and 2 workers (``kpgen.datasets.generate``), scenes per second
    measured after the workers are up, and the speed-up of 2 workers over 1.
-3. IP-Basic hole filling per 640x480 frame, ffb6d (the default) and multiscale-scaled, on generated depth.
+3. The same-process baseline: bare pyrender renders of comparable scenes (the five meshes
+   over a plane, YCB-Video's camera, one light, new random poses and one colour + depth
+   render per scene), scenes per second, median over repeats taken before and after each job
+   (so that both see the same load); the whole job's rate over it, 1 worker (one process
+   against one) and 2 workers. The goal is against pyrender's lit shader; the same scenes
+   unlit (FLAT, the shader of kpgen's colour pass, about 4x cheaper on llvmpipe) are shown
+   beside it: kpgen makes about four such renders per scene (colour; exact segmentation and
+   depth; the objects' silhouettes alone, for visib_fract) and shades in numpy.
+4. Physics on (``placement = "physics"``, same objects and distractors): the whole job with
+   1 worker, and the settling's own cost per scene (the sample's "physics" stage, which is
+   part of "sampling").
+5. IP-Basic hole filling per 640x480 frame, ffb6d (the default) and multiscale-scaled, on generated depth.
 
-Goals on a 2-core machine: at least 8 scenes/s with 2 workers; multiscale hole filling at
-most 20 ms per frame.
+Goals on a 2-core machine: at least 8 scenes/s with 2 workers; the whole job at least 0.5x
+the bare pyrender rate; multiscale hole filling at most 20 ms per frame.
 
-    python benchmarks/bench_scenes.py [--scenes 40]
+    python benchmarks/bench_scenes.py [--scenes 40] [--repeats 5]
 """
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import sys
@@ -35,6 +47,8 @@ MESHES = [
     ("fuze", ASSETS / "meshes/fuze/fuze.obj"),
 ]
 CONFIG = {"objects_per_scene": [5, 5], "distractors": [0, 3]}
+PHYSICS_CONFIG = dict(CONFIG, placement="physics")
+RATIO_GOAL = 0.5  # whole job over bare pyrender renders
 
 
 def write_library(folder: Path) -> Path:
@@ -43,7 +57,7 @@ def write_library(folder: Path) -> Path:
     return folder / "objects.toml"
 
 
-def per_stage(library: Path, cache: Path, count: int) -> dict:
+def per_stage(library: Path, cache: Path, count: int, config: dict) -> dict:
     from kpgen.datasets.generate import sample_seed
     from kpgen.datasets.library import library_records, read_library
     from kpgen.datasets.shards import ShardWriter
@@ -51,7 +65,7 @@ def per_stage(library: Path, cache: Path, count: int) -> dict:
     from kpgen.render.renderer import shared_renderer
     from kpgen.timing import StageTimer
 
-    settings = settings_from_dict(CONFIG)
+    settings = settings_from_dict(config)
     renderer = shared_renderer()
     records = library_records(read_library(library), 8, renderer, cache_dir=cache)
     models = {record.id: record.model() for record in records}
@@ -78,7 +92,7 @@ def per_stage(library: Path, cache: Path, count: int) -> dict:
             "depth_samples": [s.depth for s in samples[:10]]}
 
 
-def whole_job(library: Path, cache: Path, workers: int, count: int) -> float:
+def whole_job(library: Path, cache: Path, workers: int, count: int, config: dict) -> float:
     """Scenes per second of the job, timed from the first finished scene on (start-up excluded)."""
     from kpgen.datasets.generate import Job, generate
     from kpgen.datasets.synth import settings_from_dict
@@ -88,11 +102,70 @@ def whole_job(library: Path, cache: Path, workers: int, count: int) -> float:
         out.mkdir()
         shutil.copytree(cache, out / "keypoints")
         stamps = []
-        job = Job(library=library, out=out, num_scenes=count + 2 * workers, settings=settings_from_dict(CONFIG),
+        job = Job(library=library, out=out, num_scenes=count + 2 * workers, settings=settings_from_dict(config),
                   shard_size=count + 2 * workers, workers=workers)
         generate(job, progress=lambda n: stamps.append(time.perf_counter()))
     steady = stamps[2 * workers - 1:]
     return (len(steady) - 1) / (steady[-1] - steady[0])
+
+
+class BareRenders:
+    """Bare pyrender: one OffscreenRenderer (EGL) at 640x480 with the five meshes (loaded once,
+    centred on their bounding boxes) over a 2.4 m plane, YCB-Video's intrinsics, one
+    directional light. A scene is new random poses, seeded, and one colour + depth render.
+
+    Its GL context stays open until the process ends: deleting it would end the EGL display
+    that kpgen's renderer in this process shares.
+    """
+
+    def __init__(self):
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+        import numpy as np
+        import pyrender
+        import trimesh
+
+        from kpgen.datasets.synth import INTRINSICS
+        from kpgen.geometry import CV_TO_GL, look_at, to_homogeneous
+
+        fx, fy, cx, cy, width, height = INTRINSICS["ycb"]
+        self.scene = pyrender.Scene(ambient_light=[0.3, 0.3, 0.3])
+        self.nodes, self.heights = [], []
+        for _, path in MESHES:
+            mesh = trimesh.load(path, force="mesh")
+            if mesh.extents.max() > 10:  # the BOP models are in millimetres
+                mesh.apply_scale(0.001)
+            mesh.apply_translation(-mesh.bounds.mean(axis=0))
+            self.nodes.append(self.scene.add(pyrender.Mesh.from_trimesh(mesh)))
+            self.heights.append(float(np.linalg.norm(mesh.extents)) / 2)
+        plane = trimesh.creation.box((2.4, 2.4, 0.01))
+        self.scene.add(pyrender.Mesh.from_trimesh(plane), pose=to_homogeneous(np.eye(3), np.array([0, 0, -0.005])))
+        eye = 1.0 * np.array([0.0, -np.cos(np.radians(50)), np.sin(np.radians(50))])
+        camera_pose = np.linalg.inv(look_at(eye, np.zeros(3))) @ CV_TO_GL  # OpenGL camera-to-world
+        self.scene.add(pyrender.IntrinsicsCamera(fx, fy, cx + 0.5, cy + 0.5, znear=0.05, zfar=5.0), pose=camera_pose)
+        self.scene.add(pyrender.DirectionalLight(intensity=3.0), pose=camera_pose)
+        self.renderer = pyrender.OffscreenRenderer(width, height)
+        self.renderer.render(self.scene)  # warm-up: uploads the meshes
+        self.seed = 0
+
+    def scenes_per_second(self, count: int, flat: bool = False) -> float:
+        """Rate of ``count`` scenes, each with new seeded random poses over a 0.4 m square;
+        ``flat``: unlit (pyrender's FLAT shader, which kpgen's colour pass uses), else lit."""
+        import numpy as np
+        import pyrender
+        from scipy.spatial.transform import Rotation
+
+        from kpgen.geometry import to_homogeneous
+
+        rng = np.random.default_rng(self.seed)
+        self.seed += 1
+        flags = pyrender.RenderFlags.FLAT if flat else pyrender.RenderFlags.NONE
+        start = time.perf_counter()
+        for _ in range(count):
+            for node, height in zip(self.nodes, self.heights):
+                R = Rotation.random(random_state=rng).as_matrix()
+                self.scene.set_pose(node, to_homogeneous(R, np.array([*rng.uniform(-0.2, 0.2, 2), height])))
+            self.renderer.render(self.scene, flags=flags)
+        return count / (time.perf_counter() - start)
 
 
 def hole_filling(depth_mm: list) -> dict:
@@ -115,28 +188,65 @@ def hole_filling(depth_mm: list) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", type=int, default=40)
+    parser.add_argument("--scenes", type=int, default=40, help="scenes per measurement")
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="bare pyrender repeats: before and after each table job, the rest at the end (at least 4)")
     args = parser.parse_args()
     missing = [str(p) for _, p in MESHES if not p.exists()]
     if missing:
         sys.exit(f"bench_scenes: shared assets missing: {', '.join(missing)}")
+    load_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         library, cache = write_library(tmp), tmp / "keypoints"
-        stages = per_stage(library, cache, args.scenes)
-        rates = {w: whole_job(library, cache, w, args.scenes) for w in (1, 2)}
+        stages = per_stage(library, cache, args.scenes, CONFIG)
+        bare = BareRenders()
+        bare_rates = {False: [], True: []}  # flat? -> scenes per second of each repeat
+
+        def bare_repeat():
+            for flat, repeats in bare_rates.items():
+                repeats.append(bare.scenes_per_second(args.scenes, flat))
+
+        bare_repeat()
+        rates = {}
+        for workers in (1, 2):
+            rates[workers] = whole_job(library, cache, workers, args.scenes, CONFIG)
+            bare_repeat()
+        physics_ms = per_stage(library, cache, args.scenes, PHYSICS_CONFIG)["ms_per_scene"]["physics"]
+        physics_rate = whole_job(library, cache, 1, args.scenes, PHYSICS_CONFIG)
+        for _ in range(max(args.repeats - 3, 1)):
+            bare_repeat()
     fill = hole_filling(stages.pop("depth_samples"))
+    bare_rate, flat_rate = (statistics.median(bare_rates[flat]) for flat in (False, True))
+    ratios = {w: rates[w] / bare_rate for w in (1, 2)}
     print("ms per scene, per stage (median):")
     for stage, ms in stages["ms_per_scene"].items():
         print(f"  {stage:<13} {ms:7.1f}")
     print(f"bytes per 1000 scenes: {stages['bytes_per_1000_scenes'] / 1e9:.2f} GB")
     print(f"scenes per second: 1 worker {rates[1]:.2f}, 2 workers {rates[2]:.2f} (goal 8), "
           f"speed-up {rates[2] / rates[1]:.2f}x")
+    print(f"bare pyrender, same process: lit {bare_rate:.2f} scenes/s (median of "
+          f"{', '.join(f'{r:.2f}' for r in bare_rates[False])}), unlit {flat_rate:.2f}")
+    print(f"whole job over bare pyrender (lit): 1 worker {ratios[1]:.2f}x, 2 workers {ratios[2]:.2f}x "
+          f"(goal {RATIO_GOAL}x); over unlit: 1 worker {rates[1] / flat_rate:.2f}x")
+    print(f"physics on, 1 worker: {physics_rate:.2f} scenes/s ({physics_rate / rates[1]:.2f}x the table's); "
+          f"settling {physics_ms:.1f} ms per scene")
     print(f"hole filling per frame: ffb6d {fill['ffb6d']} ms, multiscale-scaled {fill['multiscale-scaled']} ms "
           f"(goal 20)")
+    print(f"load average (1 min): {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end")
     print(json.dumps({"benchmark": "scenes", "scenes": args.scenes, **stages,
                       "scenes_per_s_1_worker": round(rates[1], 2), "scenes_per_s_2_workers": round(rates[2], 2),
-                      "speedup_2_vs_1": round(rates[2] / rates[1], 2), "holefill_ms": fill}))
+                      "speedup_2_vs_1": round(rates[2] / rates[1], 2),
+                      "bare_pyrender_scenes_per_s": round(bare_rate, 2),
+                      "bare_pyrender_repeats": [round(r, 2) for r in bare_rates[False]],
+                      "bare_pyrender_flat_scenes_per_s": round(flat_rate, 2),
+                      "ratio_1_worker_vs_bare_flat": round(rates[1] / flat_rate, 2),
+                      "ratio_1_worker_vs_bare": round(ratios[1], 2), "ratio_2_workers_vs_bare": round(ratios[2], 2),
+                      "ratio_goal": RATIO_GOAL,
+                      "physics_scenes_per_s_1_worker": round(physics_rate, 2),
+                      "physics_ms_per_scene": round(physics_ms, 1),
+                      "holefill_ms": fill,
+                      "load_average_1min": [round(load_start, 2), round(os.getloadavg()[0], 2)]}))
 
 
 if __name__ == "__main__":

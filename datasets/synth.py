@@ -328,8 +328,8 @@ class Scene:
     height: int
 
 
-def sample_scene(assets: SceneAssets, settings: SceneSettings, rng) -> Scene:
-    """Draw a scene layout."""
+def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) -> Scene:
+    """Draw a scene layout; ``timer`` (a `StageTimer`) hears "physics", the settling."""
     K, width, height = settings.camera()
     ids = sorted(assets.objects)
     count = int(rng.integers(settings.objects_per_scene[0], settings.objects_per_scene[1] + 1))
@@ -346,7 +346,8 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng) -> Scene:
         distractors += occluders
     models = [assets.objects[i] for i in chosen] + distractors
     if settings.placement == "physics":
-        poses, table = _physics_layout(assets, models, len(occluders), settings, K, width, height, rng)
+        with (timer or StageTimer())("physics"):
+            poses, table = _physics_layout(assets, models, len(occluders), settings, K, width, height, rng)
         others = [(m, p) for m, p in zip(distractors, poses[count:])] + [table]
     elif settings.placement == "table":
         poses, table = _table_layout(assets, models, settings, K, width, height, rng)
@@ -497,7 +498,7 @@ def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: 
     scene_rng, light_rng, background_rng, sensor_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
     with timer("sampling"):
-        scene = sample_scene(assets, settings, scene_rng)
+        scene = sample_scene(assets, settings, scene_rng, timer)
         lights = sample_lights(settings, light_rng)
         ambient = float(light_rng.uniform(*settings.ambient))
         backdrop = background(assets, scene.width, scene.height, background_rng)

@@ -3,6 +3,7 @@ deterministically, and the presets named after test sets hide more of the object
 
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -18,7 +19,8 @@ pytest.importorskip("pybullet", reason="placement 'physics' needs pybullet")
 
 from kpgen.datasets.physics import drop_poses, settle  # noqa: E402
 from kpgen.datasets.presets import PRESETS, preset  # noqa: E402
-from kpgen.datasets.synth import make_assets, render_sample, settings_from_dict  # noqa: E402
+from kpgen.datasets.synth import make_assets, render_sample, sample_scene, settings_from_dict  # noqa: E402
+from kpgen.timing import StageTimer  # noqa: E402
 
 TOLERANCE_M = 0.003
 SMALL_CAMERA = [286.2, 286.8, 161.6, 120.5, 320, 240]  # LineMOD's K at half resolution
@@ -109,6 +111,19 @@ def test_importing_pybullet_prints_nothing():
     code = "from kpgen.datasets.physics import _pybullet; p = _pybullet(); p.disconnect(p.connect(p.DIRECT))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, check=True)
     assert (result.stdout, result.stderr) == (b"", b"")
+
+
+def test_the_stage_timer_hears_the_settling_and_only_with_physics(lmo_models):
+    objects = dict(zip((1, 5, 9), lmo_models))
+    seconds = {}
+    for placement in ("table", "physics"):
+        settings = settings_from_dict({"placement": placement, "objects_per_scene": [3, 3], "distractors": [0, 0]})
+        timer, start = StageTimer(), time.perf_counter()
+        sample_scene(make_assets(objects, settings, 0), settings, np.random.default_rng(0), timer)
+        seconds[placement] = (dict(timer.seconds), time.perf_counter() - start)
+    assert seconds["table"][0] == {}
+    physics, total = seconds["physics"][0]["physics"], seconds["physics"][1]
+    assert 0 < physics <= total
 
 
 def test_presets_load_and_bad_ones_are_refused():
