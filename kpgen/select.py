@@ -296,10 +296,12 @@ def holdout_report(caster, views, selection: Selection, radius_px: float) -> dic
     within ``radius_px`` (0 for a point no held-out view sees), and the mean over points.
     """
     report = {"views": len(views), "radius_px": radius_px}
-    for key, points in (("keypoints", selection.keypoints), ("baseline", selection.baseline)):
-        seen, hit = view_hits(caster, views, points, radius_px)
-        per_point = repeatability(seen, hit)
-        report[key] = {"per_point": per_point.tolist(), "seen_views": seen.sum(axis=0).tolist(),
+    # Both sets in one pass: each view's rays are cast once (its camera-frame triangles built once).
+    split = len(selection.keypoints)
+    seen, hit = view_hits(caster, views, np.concatenate([selection.keypoints, selection.baseline]), radius_px)
+    for key, columns in (("keypoints", slice(None, split)), ("baseline", slice(split, None))):
+        per_point = repeatability(seen[:, columns], hit[:, columns])
+        report[key] = {"per_point": per_point.tolist(), "seen_views": seen[:, columns].sum(axis=0).tolist(),
                        "mean": float(per_point.mean())}
     return report
 
