@@ -82,7 +82,7 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
 @click.option("--data", required=True, type=click.Path(path_type=Path),
               help="Dataset to imitate (shards, e.g. from `kpgen shards from-bop`).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Scene config TOML to write.")
-@click.option("--objects", "library", type=click.Path(path_type=Path),
+@click.option("--objects", type=click.Path(path_type=Path),
               help="Object library to calibrate the occlusion on (generates a few small batches of scenes); "
                    "without it the level is chosen from the ladder's nominal shares.")
 @click.option("--calibrate-scenes", default=12, show_default=True, type=click.IntRange(min=1),
@@ -91,7 +91,7 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
               help="Calibration trials (a bisection over the occlusion ladder).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the calibration scenes.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1))
-def fit_config_command(data, out, library, calibrate_scenes, calibrate_trials, seed, workers):
+def fit_config_command(data, out, objects, calibrate_scenes, calibrate_trials, seed, workers):
     """Write scene settings (TOML for `scenes generate --config`) that imitate a dataset's camera,
     distances, instances per frame, elevation and occlusion; prints target against fitted."""
     from kpgen.datasets.fit_config import fit_config, table_text, write_config
@@ -99,9 +99,9 @@ def fit_config_command(data, out, library, calibrate_scenes, calibrate_trials, s
 
     if not out.parent.is_dir():
         raise InputError("the folder to write the scene config in does not exist", out.parent)
-    if library is not None:
-        read_library(library)
-    fit = fit_config(data, library, calibrate_scenes, calibrate_trials, seed, workers,
+    if objects is not None:
+        read_library(objects)
+    fit = fit_config(data, objects, calibrate_scenes, calibrate_trials, seed, workers,
                      notify=lambda line: click.echo(f"kpgen: {line}", err=True))
     write_config(fit, out, data)
     click.echo(table_text(fit))

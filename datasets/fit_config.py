@@ -244,8 +244,8 @@ def calibrate(settings: dict, target: tuple, library, scenes: int, trials: int, 
     return level, shares, tried
 
 
-def fit_config(folder, library=None, scenes: int = 12, trials: int = 3, seed: int = 0, workers: int = 1,
-               notify=None) -> Fitted:
+def fit_config(folder, library=None, calibrate_scenes: int = 12, calibrate_trials: int = 3, seed: int = 0,
+               workers: int = 1, notify=None) -> Fitted:
     """The `Fitted` settings imitating the dataset ``folder``; the occlusion level calibrated on
     the object ``library`` when given (`calibrate`), else chosen by its `NOMINAL` shares."""
     target = measure(folder)
@@ -257,9 +257,11 @@ def fit_config(folder, library=None, scenes: int = 12, trials: int = 3, seed: in
                       f"nominal, default ladder without --objects: measured on {NOMINAL_SOURCE}")
     else:
         base = {**fit.settings, "placement": "physics"}
-        level, measured, tried = calibrate(base, shares, library, scenes, trials, seed, workers, notify)
+        level, measured, tried = calibrate(base, shares, library, calibrate_scenes, calibrate_trials, seed, workers,
+                                           notify)
         trials_text = ", ".join(f"{k}: {_shares_text(s)}" for k, s in tried)
-        add_occlusion(fit, shares, level, measured, f"calibrated on {scenes} scenes of {library}; tried {trials_text}")
+        add_occlusion(fit, shares, level, measured,
+                      f"calibrated on {calibrate_scenes} scenes of {library}; tried {trials_text}")
     return fit
 
 

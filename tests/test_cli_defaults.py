@@ -14,6 +14,7 @@ import pytest
 from kpgen.cli.main import main
 from kpgen.datasets import holefill
 from kpgen.datasets.bop_import import from_bop
+from kpgen.datasets.fit_config import fit_config
 from kpgen.datasets.generate import Job
 from kpgen.detect import DETECTORS
 from kpgen.keypoint_job import JobSettings
@@ -46,6 +47,7 @@ SOURCES = [  # (command path, what its defaults come from, options that must be 
     (("scenes", "generate"), Job, {"shard_size", "workers", "shard_index", "num_shards", "seed", "gl"}),
     (("fill-depth",), holefill.fill_depth, {"method", "blur", "max_depth"}),
     (("shards", "from-bop"), from_bop, {"holefill", "shard_size"}),
+    (("scenes", "fit-config"), fit_config, {"calibrate_scenes", "calibrate_trials", "seed", "workers"}),
 ]
 
 
