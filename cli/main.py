@@ -3,7 +3,9 @@
 A user's mistake (a `KpgenError`) is printed as one line on stderr with exit status 2.
 """
 
+import atexit
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -14,11 +16,27 @@ from kpgen.errors import InputError, Interrupted, KpgenError
 from kpgen.signals import handle_stop_signals, signal_of
 
 ERROR_EXIT = 2
+# Commands whose process ends as soon as they have returned (see `_Group.main`): everything they
+# write is written and closed (atomically) before they return.
+QUICK_EXIT_COMMANDS = frozenset({"select"})
 
 
 class _Group(click.Group):
     """A click group that turns `KpgenError` into one line and a non-zero exit, and Ctrl-C
     or SIGTERM (after the job's own cleanup) into one line and exit status 128 + signal."""
+
+    def main(self, args=None, **extra):
+        """As a process's command (arguments from ``sys.argv``), a `QUICK_EXIT_COMMANDS` command
+        ends the process once it is done: exit status and messages as ever, atexit handlers run,
+        stdout and stderr flushed, but the interpreter is not torn down (unloading numpy, scipy,
+        trimesh, OpenCV and OpenGL takes about 0.25 s, a tenth of a small `kpgen select`)."""
+        words = sys.argv[1:] if args is None else args
+        if args is not None or not words or words[0] not in QUICK_EXIT_COMMANDS or not extra.get("standalone_mode", True):
+            return super().main(args, **extra)
+        try:
+            super().main(args, **extra)
+        except SystemExit as done:
+            _exit_now(done.code)
 
     def invoke(self, ctx):
         handle_stop_signals()
@@ -35,6 +53,23 @@ class _Group(click.Group):
             click.echo(f"kpgen: interrupted by {signal.Signals(signum).name}: stopped cleanly, nothing "
                        f"half-written was left; run the same command again to continue", err=True)
             ctx.exit(128 + signum)
+
+
+def _exit_now(code):
+    """End the process with ``code`` (a `SystemExit` code: None, a number or a message) after the
+    atexit handlers, with stdout and stderr flushed, without finalising the interpreter."""
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        print(code, file=sys.stderr)
+        code = 1
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: as Python's own exit reports it
+            code = code or 120
+    os._exit(code)
 
 
 @click.group(cls=_Group)
