@@ -81,7 +81,8 @@ def oracle_auc(test: Path) -> dict:
     records = []
     for index, frame in enumerate(frame_ids(dataset)):
         item = inputs[index]
-        outputs = oracle_outputs(item["labels"], item["keypoint_offset"], item["center_offset"], 3)
+        outputs = oracle_outputs(item["labels"], item["keypoint_offset"], item["center_offset"],
+                                 max(models) + 1)
         estimates = [{"obj_id": e.obj_id, "R": e.R, "t": e.t, "voted": e.voted}
                      for e in estimate_poses(item["points"][:, :3], *outputs, table, min_points=10)]
         records += score_frame(frame, dataset[index], estimates, models)
