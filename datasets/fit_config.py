@@ -24,7 +24,6 @@ under a comment giving the target it came from:
   each level's `NOMINAL` shares stand in for the measurement.
 """
 
-import math
 import tempfile
 from collections import Counter
 from dataclasses import dataclass, fields
@@ -34,7 +33,7 @@ import numpy as np
 
 from kpgen.constants import MAX_INSTANCES
 from kpgen.errors import InputError
-from kpgen.io import write_atomic
+from kpgen.io import toml_value, write_atomic
 from kpgen.datasets.shards import IMAGE_FIELDS, Dataset
 from kpgen.datasets.stats import sample_plane_elevation
 from kpgen.datasets.synth import SceneSettings
@@ -263,17 +262,6 @@ def fit_config(folder, library=None, calibrate_scenes: int = 12, calibrate_trial
         add_occlusion(fit, shares, level, measured,
                       f"calibrated on {calibrate_scenes} scenes of {library}; tried {trials_text}")
     return fit
-
-
-def toml_value(value) -> str:
-    """A TOML literal of a bool, int, float, string or list of them."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value) if isinstance(value, int) or math.isfinite(value) else "nan"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    return "[" + ", ".join(toml_value(v) for v in value) + "]"
 
 
 def toml_text(fit: Fitted, source) -> str:

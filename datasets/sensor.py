@@ -64,7 +64,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import numbers
 import tomllib
@@ -76,6 +75,7 @@ import numpy as np
 import scipy.special
 
 from kpgen.errors import InputError
+from kpgen.io import toml_value
 from kpgen.datasets.holefill import validated_depth
 
 __all__ = [
@@ -306,18 +306,8 @@ def _check_real(name, value, low=None, high=None, low_open=False, inf=False) -> 
 
 def sensor_toml(model: SensorModel) -> str:
     """Every field of ``model`` as a TOML ``[sensor]`` table (text), read back by `sensor_from_toml`."""
-    lines = ["[sensor]"]
-    for item in dataclasses.fields(model):
-        value = getattr(model, item.name)
-        if isinstance(value, (bool, np.bool_)):
-            text = "true" if value else "false"
-        elif isinstance(value, str):
-            text = json.dumps(value)
-        elif isinstance(value, numbers.Integral):
-            text = str(int(value))
-        else:
-            text = "inf" if math.isinf(value) else repr(float(value))
-        lines.append(f"{item.name} = {text}")
+    lines = ["[sensor]"] + [f"{item.name} = {toml_value(getattr(model, item.name))}"
+                            for item in dataclasses.fields(model)]
     return "\n".join(lines) + "\n"
 
 

@@ -8,6 +8,9 @@ when writing fails. A failure is an `InputError` naming the file and the operati
 reason.
 """
 
+import json
+import math
+import numbers
 import os
 import re
 import shutil
@@ -154,6 +157,25 @@ def prepare_output_dir(path) -> Path:
 
 
 # -- images -------------------------------------------------------------------------------
+
+
+def toml_value(value) -> str:
+    """The TOML literal of a bool, integer, real number (inf and nan too), string or list of
+    them (numpy scalars included), for the TOML files kpgen writes."""
+    if isinstance(value, (bool, np.bool_)):
+        return "true" if value else "false"
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        value = float(value)
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a TOML basic string
+    return "[" + ", ".join(toml_value(v) for v in value) + "]"
 
 
 def image_size(path) -> tuple:
