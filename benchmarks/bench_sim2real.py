@@ -87,18 +87,13 @@ def make_scenes(root: Path, library: Path, settings: dict, counts: dict, keypoin
 
 
 def import_real(root: Path, keypoints: Path) -> Path:
-    """The five ycbv_mini frames as shards, with the keypoint files of the synthetic library."""
+    """The five ycbv_mini frames as shards, with the keypoint files of the synthetic library
+    (``keypoints``, the generate cache: NAME_8_kps.txt and NAME_corners.txt side by side)."""
     from kpgen.datasets.ycbv_import import from_ycbv
     from kpgen.render.renderer import shared_renderer
 
-    flat = root / "keypoint_files"  # `--keypoints DIR` wants NAME_8_kps.txt side by side
-    flat.mkdir()
-    for name in OBJECTS:
-        for suffix in ("_8_kps.txt", "_corners.txt"):
-            found = sorted(keypoints.rglob(f"{name}{suffix}"))
-            (flat / f"{name}{suffix}").write_bytes(found[0].read_bytes())
     out = root / "real"
-    from_ycbv(YCBV, out, shared_renderer(), split="all", keypoints_dir=flat)
+    from_ycbv(YCBV, out, shared_renderer(), split="all", keypoints_dir=keypoints)
     return out
 
 
