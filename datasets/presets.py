@@ -18,16 +18,17 @@ PRESETS = {
         "occlusion": 1.0, "distractors": [1, 3], "occluders": [4, 6], "camera_distance": [0.8, 1.1],
         "elevation_deg": [15.0, 45.0],
     },
-    # YCB-Video: a few household objects side by side on a table, a Kinect at about 1 m, 35
-    # degrees above the table (the five ycbv_mini frames: 4 objects each, 50 % of the instances
-    # below 0.9 visible, none below 0.5, median distance 1.03 m, table plane at 35 degrees).
-    # Loose piles and no occluders: on 32 scenes of their four objects (seed 5) 36 % were below
-    # 0.9 and 9 % below 0.5, median distance 1.04 m, 4.0 instances per frame; tighter piles
-    # raise both shares together (40 % and 14-19 %).
+    # YCB-Video: a few household objects set out side by side on a table, a Kinect at about
+    # 1 m, 35 degrees above the table (the five ycbv_mini frames: 4 objects each, 50 % of the
+    # instances below 0.9 visible, none below 0.5, median distance 1.03 m). Staged, as
+    # people set them out for the camera: the tall ones at the back hide in part behind
+    # those in front, seldom wholly. On 96 scenes of their four objects (seeds 5 and 7)
+    # 47 % were below 0.9 and 3 % below 0.5, median distance 1.03 m, 4.0 instances per
+    # frame. Views at 20-40 degrees, a little lower than the real 35: higher views hide less.
     "ycbv": {
-        "placement": "physics", "intrinsics": "ycb", "objects_per_scene": [4, 5], "repeats": False,
-        "occlusion": 0.3, "distractors": [0, 2], "occluders": [0, 0], "camera_distance": [0.85, 1.2],
-        "elevation_deg": [25.0, 45.0],
+        "placement": "table", "arrangement": "staged", "intrinsics": "ycb", "objects_per_scene": [4, 5],
+        "repeats": False, "occlusion": 1.0, "distractors": [0, 2], "camera_distance": [0.85, 1.2],
+        "elevation_deg": [20.0, 40.0],
     },
 }
 

@@ -11,8 +11,11 @@ Two placement modes:
   random azimuth, an elevation and a distance drawn from their ranges.
 - "floating": objects float in the view frustum at random orientations; bounding spheres
   never overlap.
-``occlusion`` in [0,1] packs the objects tighter (table: a smaller disk; floating: a
-smaller window of the image), which makes them hide each other more.
+``occlusion`` in [0,1] packs the objects tighter (table: a smaller part of the table;
+floating: a smaller window of the image), which makes them hide each other more.
+``arrangement`` "staged" (table only) sets the objects out as a person does for a camera,
+as in YCB-Video: the tallest first, at the back, each next one as close in front of those
+already there as it fits, so that they hide each other in part but seldom wholly.
 - "physics": objects and distractors are dropped in a random orientation over a disk of the
   table and settle with a rigid-body simulation (`kpgen.datasets.physics`), so they lean on
   and lie on each other; ``occluders`` more distractors fall between the camera and the pile.
@@ -29,7 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from kpgen.constants import MAX_INSTANCES
 from kpgen.errors import InputError
-from kpgen.geometry import intrinsics, look_at, pixel_rays, to_homogeneous
+from kpgen.geometry import convex_outline, intrinsics, look_at, outlines_apart, pixel_rays, to_homogeneous
 from kpgen.io import IMAGE_SUFFIXES
 from kpgen.mesh import model_from_trimesh
 from kpgen.timing import StageTimer
@@ -46,6 +49,8 @@ INTRINSICS = {
     "linemod": (572.4114, 573.57043, 325.2611, 242.04899, 640, 480),
 }
 PLACEMENTS = ("table", "floating", "physics")
+ARRANGEMENTS = ("scatter", "staged")
+STAGING_CANDIDATES = 10  # free spots drawn per staged object, the one nearest its aim is taken
 TABLE_SIZE_M = 2.4
 
 
@@ -61,6 +66,7 @@ class SceneSettings:
     """
 
     placement: str = "table"
+    arrangement: str = "scatter"
     objects_per_scene: tuple = (3, 6)
     repeats: bool = True
     occlusion: float = 0.3
@@ -180,6 +186,10 @@ def validate(settings: SceneSettings, source="config"):
         raise InputError("distractors must be 0 <= low <= high", source)
     if not 0 <= settings.occluders[0] <= settings.occluders[1]:
         raise InputError("occluders must be 0 <= low <= high", source)
+    if settings.arrangement not in ARRANGEMENTS:
+        raise InputError(f"arrangement {settings.arrangement!r} is not one of {', '.join(ARRANGEMENTS)}", source)
+    if settings.arrangement == "staged" and settings.placement != "table":
+        raise InputError("arrangement = 'staged' needs placement = 'table'", source)
     if settings.occluders[1] > 0 and settings.placement != "physics":
         raise InputError("occluders (distractors between the camera and the objects) need placement = 'physics'",
                          source)
@@ -363,11 +373,13 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) 
 def _table_layout(assets, models, settings, K, width, height, rng):
     """Poses (camera frame) resting ``models`` on the table without overlap, and the table.
 
-    The objects are packed into a disk whose radius grows with their footprints and shrinks
-    with ``occlusion``; the camera backs off (within its distance range) until the disk fits
-    in the view, and objects that find no free spot in it are left out.
+    The objects are packed into the part of the table the camera sees (an ellipse, longer
+    along the line of sight as the view is foreshortened), scaled down to a size that grows
+    with their footprints and shrinks with ``occlusion``; the camera backs off (within its
+    distance range) until that fits. An object that finds no free spot widens the ellipse,
+    up to the whole view; one that finds none even then is left out.
     """
-    placed = []  # [model, world pose, footprint centre xy, footprint radius]
+    placed = []  # [model, world pose, footprint centre xy, footprint outline, height]
     for model in models:
         transforms, probabilities = assets.stable_poses(model)
         rest = transforms[int(rng.choice(len(transforms), p=probabilities))]
@@ -375,38 +387,70 @@ def _table_layout(assets, models, settings, K, width, height, rng):
         world = yaw @ rest
         points = model.vertices @ world[:3, :3].T + world[:3, 3]
         centre = (points[:, :2].max(axis=0) + points[:, :2].min(axis=0)) / 2
-        radius = float(np.linalg.norm(points[:, :2] - centre, axis=1).max())
-        placed.append([model, world, centre, radius])
-    radii = np.array([p[3] for p in placed])
+        placed.append([model, world, centre, convex_outline(points[:, :2] - centre), np.ptp(points[:, 2])])
+    radii = np.array([np.linalg.norm(p[3], axis=1).max() for p in placed])
     packing = max(radii.max(), np.sqrt((radii ** 2).sum()) * (2.2 - 1.8 * settings.occlusion))
-    view = 0.8 * min(width / K[0, 0], height / K[1, 1]) / 2  # disk radius per metre of distance
-    low, high = settings.camera_distance
-    distance = float(np.clip(max(rng.uniform(low, high), packing / view), low, high))
-    disk = min(packing, view * distance)
-    positions = []
-    for model, world, centre, radius in placed:
-        spot = None
-        for _ in range(200):
-            candidate = rng.uniform(-1, 1, 2) * disk
-            if np.linalg.norm(candidate) > disk:
-                continue
-            if all(np.linalg.norm(candidate - q) >= radius + r + 1e-3 for q, r in positions):
-                spot = candidate
-                break
-        if spot is None:
-            positions.append((np.full(2, np.inf), 0.0))
-            continue
-        world[:2, 3] += spot - centre
-        positions.append((spot, radius))
     elevation = np.radians(rng.uniform(*settings.elevation_deg))
     azimuth = rng.uniform(0, 2 * np.pi)
-    target = np.array([*rng.uniform(-0.1, 0.1, 2) * disk, 0.02])
+    towards = np.array([np.cos(azimuth), np.sin(azimuth)])  # on the table, from the pile to the camera
+    # per metre of camera distance: the seen table's half-width, and its half-depth (foreshortened)
+    half_width = 0.8 * width / 2 / K[0, 0]
+    half_depth = 0.8 * height / 2 / K[1, 1] / max(np.sin(elevation), 0.4)
+    low, high = settings.camera_distance
+    distance = float(np.clip(max(rng.uniform(low, high), packing / half_width), low, high))
+    axes = distance * np.column_stack([[-towards[1], towards[0]], towards]) * [half_width, half_depth]
+    scale = min(1.0, packing / (half_width * distance))
+    outlines = [None] * len(placed)  # on the table, once placed
+    order = range(len(placed)) if settings.arrangement == "scatter" else np.argsort([-p[4] for p in placed],
+                                                                                     kind="stable")
+    for k in order:
+        model, world, centre, outline, _ = placed[k]
+        aim = None if settings.arrangement == "scatter" else _staging_aim(outlines, outline, towards, scale * axes[:, 1])
+        spot, scale = _free_spot(outlines, outline, axes, scale, rng, aim)
+        if spot is not None:
+            world[:2, 3] += spot - centre
+            outlines[k] = outline + spot
+    target = np.array([*rng.uniform(-0.1, 0.1, 2) * scale * half_width * distance, 0.02])
     eye = target + distance * np.array([np.cos(elevation) * np.cos(azimuth),
                                         np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
     camera = look_at(eye, target, up=(0, 0, 1))
-    poses = [camera @ p[1] if np.isfinite(pos[0]).all() else None for p, pos in zip(placed, positions)]
+    poses = [None if o is None else camera @ p[1] for p, o in zip(placed, outlines)]
     table = assets.tables[int(rng.integers(len(assets.tables)))]
     return poses, (table, camera)
+
+
+def _staging_aim(outlines: list, outline: np.ndarray, towards: np.ndarray, back: np.ndarray) -> np.ndarray:
+    """(2,) metres: where a staged object of ``outline`` (F,2) would best stand: one footprint
+    radius in front of (``towards`` the camera from) the middle of the ``outlines`` placed so
+    far (None for those not yet placed); for the first, ``back``, the far end of the table seen."""
+    others = [o for o in outlines if o is not None]
+    if not others:
+        return -back
+    return np.mean([o.mean(axis=0) for o in others], axis=0) + towards * np.linalg.norm(outline, axis=1).max()
+
+
+def _free_spot(outlines: list, outline: np.ndarray, axes: np.ndarray, scale: float, rng, aim=None, tries=50,
+               growth=1.1) -> tuple:
+    """(spot (2,) metres or None, scale): a point drawn uniformly in the ellipse of semi-axes
+    ``scale`` x the columns of ``axes`` (2,2) metres where ``outline`` (F,2), moved there,
+    stays 1 mm clear of ``outlines`` (None for those not placed). With an ``aim`` (2,), the
+    one nearest it of `STAGING_CANDIDATES` such points. The scale grows by ``growth`` after
+    ``tries`` draws that found none, up to 1; None when even that ellipse is full."""
+    others = [o for o in outlines if o is not None]
+    while True:
+        found = []
+        for _ in range(tries):
+            angle = rng.uniform(0, 2 * np.pi)
+            candidate = scale * np.sqrt(rng.random()) * axes @ [np.cos(angle), np.sin(angle)]
+            if all(outlines_apart(outline + candidate, other, 1e-3) for other in others):
+                found.append(candidate)
+                if aim is None or len(found) == STAGING_CANDIDATES:
+                    break
+        if found:
+            return (found[0] if aim is None else min(found, key=lambda c: np.linalg.norm(c - aim))), scale
+        if scale >= 1.0:
+            return None, scale
+        scale = min(scale * growth, 1.0)
 
 
 def _physics_layout(assets, models, occluders, settings, K, width, height, rng):

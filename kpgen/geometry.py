@@ -80,6 +80,26 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+def convex_outline(points: np.ndarray) -> np.ndarray:
+    """(F,2) counter-clockwise corners of the convex hull of (N,2) ``points``."""
+    from scipy.spatial import ConvexHull
+
+    return points[ConvexHull(points).vertices]
+
+
+def outlines_apart(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
+    """Whether convex outlines ``a`` (F,2) and ``b`` (G,2), counter-clockwise, lie at least
+    ``gap`` apart along the normal of some edge of either (the separating axis test)."""
+    for outline in (a, b):
+        edges = np.roll(outline, -1, axis=0) - outline
+        normals = np.column_stack([edges[:, 1], -edges[:, 0]]) / np.linalg.norm(edges, axis=1, keepdims=True)
+        along_a, along_b = a @ normals.T, b @ normals.T  # (F,E), (G,E)
+        gaps = np.maximum(along_b.min(axis=0) - along_a.max(axis=0), along_a.min(axis=0) - along_b.max(axis=0))
+        if (gaps >= gap).any():
+            return True
+    return False
+
+
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H,W,3) float64 camera-frame points (m) of an (H,W) depth map in metres (0 gives 0)."""
     h, w = depth.shape

@@ -127,8 +127,8 @@ def test_the_stage_timer_hears_the_settling_and_only_with_physics(lmo_models):
 
 
 def test_presets_load_and_bad_ones_are_refused():
-    for name in PRESETS:
-        assert settings_from_dict(preset(name), f"preset {name}").placement == "physics"
+    placements = {name: settings_from_dict(preset(name), f"preset {name}").placement for name in PRESETS}
+    assert placements == {"lmo": "physics", "ycbv": "table"}
     with pytest.raises(InputError, match="unknown scene preset 'bop'; known: lmo, ycbv"):
         preset("bop")
     with pytest.raises(InputError, match="occluders .* need placement = 'physics'"):
