@@ -6,8 +6,9 @@
    (0.753) for all four: appearance does not tell them apart, the synthetic and the real
    objects differ in colour, and the settings compete on geometry, clutter and sensor alone.
    Keypoints: `kpgen select` (shading, 8) once, shared by every setting and the real frames.
-2. Per generator setting (``--settings``; default: today's defaults, the ``ycbv`` preset, the
-   ``ycbv`` preset with physics off, i.e. ``placement = "table"``): ``--train-scenes`` synthetic
+2. Per generator setting (``--settings``; default: today's defaults, the ``ycbv`` preset (staged
+   table scenes), the ``ycbv`` preset with its objects poured in loose piles by physics instead,
+   ``placement = "physics"``, ``occlusion = 0.3``): ``--train-scenes`` synthetic
    scenes (seed 1), 16 for validation (seed 2) and ``--test-scenes`` held out (seed 3), all at
    160x120 with YCB-Video's camera scaled by 1/4, the size the real 640x480 frames are scaled
    down to for the network.
@@ -47,7 +48,8 @@ def generator_settings(names: list) -> dict:
     """{name: settings table} of the settings to compare (module docstring)."""
     from kpgen.datasets.presets import preset
 
-    known = {"defaults": {}, "ycbv": preset("ycbv"), "ycbv-no-physics": {**preset("ycbv"), "placement": "table"}}
+    known = {"defaults": {}, "ycbv": preset("ycbv"),
+             "ycbv-physics": {**preset("ycbv"), "placement": "physics", "arrangement": "scatter", "occlusion": 0.3}}
     unknown = [n for n in names if n not in known]
     if unknown:
         sys.exit(f"bench_sim2real: unknown settings {', '.join(unknown)}; known: {', '.join(known)}")
@@ -132,7 +134,7 @@ def statistics_gap(synthetic: Path, real: Path) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--settings", default="defaults,ycbv,ycbv-no-physics")
+    parser.add_argument("--settings", default="defaults,ycbv,ycbv-physics")
     parser.add_argument("--steps", type=int, default=1200, help="training steps of batch 8 per setting")
     parser.add_argument("--train-scenes", type=int, default=300)
     parser.add_argument("--test-scenes", type=int, default=40)
