@@ -26,6 +26,8 @@ NUM_SCENES, SHARD_SIZE = 8, 2
 SCENES_TOML = ("intrinsics = [286.2, 286.8, 161.6, 120.5, 320, 240]\n"
                "objects_per_scene = [2, 3]\ndistractors = [0, 1]\n")
 QUICK_SELECT = ["--views", "16", "--holdout-views", "4", "--image-size", "160"]
+# `kpgen select` interrupted after its first mesh: still over a second of work left per mesh.
+SIGNALLED_SELECT = ["--views", "32", "--holdout-views", "8", "--image-size", "240"]
 # The library TOML names objects unlike their files, as BOP-style folders do (obj_000001.ply = "ape").
 RENAMED = {"can.glb": "soup", "box.glb": "cereal"}
 
@@ -127,17 +129,29 @@ def named_library(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def references(fresh_library, named_library, tmp_path_factory) -> dict:
-    """Uninterrupted runs of both libraries, and what they printed."""
+    """Uninterrupted runs of both libraries (the two at once), and what they printed."""
+    outs = {kind: tmp_path_factory.mktemp(f"reference-{kind}") / "ds" for kind in ("fresh", "named")}
+    jobs = {kind: start(generate_command(library, outs[kind], workers=2))
+            for kind, library in (("fresh", fresh_library), ("named", named_library))}
     made = {}
-    for kind, library in (("fresh", fresh_library), ("named", named_library)):
-        out = tmp_path_factory.mktemp(f"reference-{kind}") / "ds"
-        result = run(generate_command(library, out, workers=2))
-        assert result.returncode == 0, result.stderr
-        made[kind] = (out, result)
+    for kind, job in jobs.items():
+        stdout, stderr = job.communicate(timeout=300)
+        assert job.returncode == 0, stderr
+        made[kind] = (outs[kind], subprocess.CompletedProcess(job.args, job.returncode, stdout, stderr))
     return made
 
 
-LIBRARIES = {"fresh": "fresh_library", "named": "named_library"}
+def with_cached_keypoints(out: Path, references) -> Path:
+    """``out`` as a job on the fresh library leaves it when killed after selecting and before its
+    first manifest: the keypoint cache alone (the reference's). The cases about shards start
+    there instead of paying for SIFT-FPS again; the rerun reads the cache as after any kill."""
+    shutil.copytree(references["fresh"][0] / "keypoints", out / "keypoints")
+    return out
+
+
+# kind -> (library fixture, reference); "cached": the fresh library, its keypoints already in the cache
+LIBRARIES = {"fresh": ("fresh_library", "fresh"), "cached": ("fresh_library", "fresh"),
+             "named": ("named_library", "named")}
 
 
 # ---------------------------------------------------------------------------- keypoint files
@@ -199,9 +213,9 @@ def between_shards(out: Path) -> bool:
 
 KILLS = [  # (library, workers, moment, shards listed when it landed)
     ("fresh", 1, during_selection, None),
-    ("fresh", 2, inside_second_shard, range(0, 2)),  # the case reported in the issue
-    ("fresh", 1, inside_first_shard, range(0, 1)),
-    ("fresh", 1, between_shards, range(1, 4)),
+    ("fresh", 2, inside_second_shard, range(0, 2)),  # the case reported in the issue: selected, then killed
+    ("cached", 1, inside_first_shard, range(0, 1)),
+    ("cached", 1, between_shards, range(1, 4)),
     ("named", 2, inside_first_shard, range(0, 1)),
     ("named", 1, between_shards, range(1, 4)),
 ]
@@ -211,8 +225,11 @@ KILLS = [  # (library, workers, moment, shards listed when it landed)
                          ids=[f"{k}-{w}w-{m.__name__}" for k, w, m, _ in KILLS])
 def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(kind, workers, moment, landed, references,
                                                               request, tmp_path):
-    library = request.getfixturevalue(LIBRARIES[kind])
+    fixture, reference = LIBRARIES[kind]
+    library = request.getfixturevalue(fixture)
     out = tmp_path / "ds"
+    if kind == "cached":
+        with_cached_keypoints(out, references)
     command = generate_command(library, out, workers)
     job = start(command)
     wait_until(lambda: moment(out), moment.__name__)
@@ -222,13 +239,13 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_dataset(kind, workers, momen
         assert not (out / "manifest.json").exists(), "the kill should land before the manifest exists"
     else:
         assert len(listed(out)) in landed, "the kill landed at another stage"
-    assert_resumes_to(command, out, references[kind][0])
+    assert_resumes_to(command, out, references[reference][0])
 
 
 def test_kill_while_the_manifest_is_rewritten(fresh_library, references, tmp_path):
     """The manifest is written to manifest.json.tmp, fsynced and renamed: a kill during that
     write leaves the old manifest and part of the new one. The rerun must not trip on it."""
-    out = tmp_path / "ds"
+    out = with_cached_keypoints(tmp_path / "ds", references)
     command = generate_command(fresh_library, out)
     job = start(command)
     wait_until(lambda: between_shards(out), "a shard is listed")
@@ -244,7 +261,7 @@ def test_kill_while_the_manifest_is_rewritten(fresh_library, references, tmp_pat
 @pytest.mark.parametrize("signum, group", [(signal.SIGINT, True), (signal.SIGTERM, False)],
                          ids=["ctrl-c-to-the-group", "sigterm-to-the-parent"])
 def test_generate_stops_cleanly_on_a_signal_and_continues(signum, group, fresh_library, references, tmp_path):
-    out = tmp_path / "ds"
+    out = with_cached_keypoints(tmp_path / "ds", references)
     command = generate_command(fresh_library, out, workers=2)
     job = start(command)
     wait_until(lambda: inside_second_shard(out), "the second shard is being written")
@@ -280,7 +297,8 @@ def keypoint_sets(folder: Path) -> dict:
                          ids=["sigint-2-workers", "sigterm-1-worker"])
 def test_select_stops_cleanly_on_a_signal_and_continues(signum, workers, three_meshes, tmp_path):
     out = tmp_path / "keypoints"
-    command = kpgen_command("select", "--mesh-dir", three_meshes, "--out", out, "--workers", workers)
+    command = kpgen_command("select", "--mesh-dir", three_meshes, "--out", out, "--workers", workers,
+                            *SIGNALLED_SELECT)
     job = start(command)
     wait_until(lambda: out.is_dir() and any(out.glob("*_keypoints.json")), "a first mesh is written")
     os.killpg(job.pid, signum)

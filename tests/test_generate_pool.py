@@ -31,11 +31,20 @@ print(json.dumps({"lines": lines, "parent_loaded_gl": "pyrender" in sys.modules}
 """
 
 
+def start_job(library: Path, out: Path, workers: int) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", JOB, str(library), str(out), json.dumps(CONFIG), str(workers)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish_job(started: subprocess.Popen) -> dict:
+    """What the job of `start_job` reported, once it has ended well."""
+    stdout, stderr = started.communicate(timeout=300)
+    assert started.returncode == 0, stderr
+    return json.loads(stdout.splitlines()[-1])
+
+
 def job(library: Path, out: Path, workers: int) -> dict:
-    done = subprocess.run([sys.executable, "-c", JOB, str(library), str(out), json.dumps(CONFIG), str(workers)],
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    return json.loads(done.stdout.splitlines()[-1])
+    return finish_job(start_job(library, out, workers))
 
 
 def dataset_files(out: Path) -> dict:
@@ -56,8 +65,10 @@ def fresh_library(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def runs(fresh_library, tmp_path_factory) -> dict:
+    """workers -> (dataset, report) of a pooled and a single-process job, run at the same time."""
     root = tmp_path_factory.mktemp("runs")
-    return {workers: (root / f"w{workers}", job(fresh_library, root / f"w{workers}", workers)) for workers in (2, 1)}
+    started = {workers: start_job(fresh_library, root / f"w{workers}", workers) for workers in (2, 1)}
+    return {workers: (root / f"w{workers}", finish_job(process)) for workers, process in started.items()}
 
 
 def test_the_pool_selects_what_one_process_selects_byte_for_byte(runs):
