@@ -16,12 +16,15 @@ under a comment giving the target it came from:
   estimated per frame from the depth of the pixels of no instance
   (`kpgen.datasets.stats.plane_elevation_deg`); frames without a clear plane are left out and
   counted; with none, the generator's default range is kept and the comment says so.
-- ``placement = "physics"`` and the occlusion keys (``occlusion``, ``occluders``,
-  ``distractors``): a level of `OCCLUSION_LADDER`, ordered from least to most occluded, whose
-  shares of instances below 0.9 and 0.5 visible come closest to the target's (the sum of the
-  two differences). With an object library, `calibrate` measures the levels on a few small
-  batches of scenes of the fitted settings (a bisection on the share below 0.9); without one,
-  each level's `NOMINAL` shares stand in for the measurement.
+- the placement and the occlusion keys (``occlusion``, ``occluders``, ``distractors``): a
+  `Ladder` of levels, ordered from least to most occluded, and the level whose shares of
+  instances below 0.9 and 0.5 visible come closest to the target's (the sum of the two
+  differences). Two ladders hide objects in two ways: `PILES`, poured by physics, hide some
+  objects deeply; `STAGED` table scenes (tall objects behind short ones) hide many in part and
+  few wholly. A target with few deeply hidden instances for its partly hidden ones (see
+  `ladder_for`) gets `STAGED`. With an object library, `calibrate` measures the levels on a
+  few small batches of scenes of the fitted settings (a bisection on the share below 0.9);
+  without one, each level's nominal shares stand in for the measurement.
 """
 
 import tempfile
@@ -42,18 +45,41 @@ DISTANCE_QUANTILES = (0.05, 0.95)
 COUNT_QUANTILES = (0.05, 0.95)
 ELEVATION_QUANTILES = (0.05, 0.95)
 VISIBLE_BELOW = (0.9, 0.5)
-# Occlusion levels (with placement "physics"), least occluded first.
-OCCLUSION_LADDER = (
+NOMINAL_SOURCE = "12 scenes of the LM-O ape, can and duck (4-6 objects, 0.8-1.1 m, 25-55 degrees)"
+
+
+@dataclass(frozen=True)
+class Ladder:
+    """Occlusion levels, least occluded first: ``base`` keys shared by all, ``levels`` the keys
+    of each, ``nominal`` the shares below VISIBLE_BELOW each gave on NOMINAL_SOURCE (seed 0,
+    LineMOD camera), ``placement`` the comment on how the objects are placed."""
+
+    name: str
+    base: dict
+    levels: tuple
+    nominal: tuple
+    placement: str
+
+
+PILES = Ladder("piles", {"placement": "physics"}, (
     {"occlusion": 0.0, "distractors": [0, 1], "occluders": [0, 0]},
     {"occlusion": 0.3, "distractors": [0, 2], "occluders": [0, 1]},
     {"occlusion": 0.5, "distractors": [1, 2], "occluders": [1, 2]},
     {"occlusion": 0.75, "distractors": [1, 3], "occluders": [2, 4]},
     {"occlusion": 1.0, "distractors": [1, 3], "occluders": [4, 6]},
-)
-# Shares of instances below 0.9 and 0.5 visible that each level gave on 12 scenes (seed 0) of the
-# LM-O ape, can and duck: LineMOD camera, 4-6 objects, 0.8-1.1 m, elevation 25-55 degrees.
-NOMINAL = ((0.11, 0.00), (0.14, 0.03), (0.18, 0.03), (0.34, 0.08), (0.42, 0.15))
-NOMINAL_SOURCE = "12 scenes of the LM-O ape, can and duck (4-6 objects, 0.8-1.1 m, 25-55 degrees)"
+), ((0.11, 0.00), (0.14, 0.03), (0.18, 0.03), (0.34, 0.08), (0.42, 0.15)),
+    "objects settle on and against each other")
+STAGED = Ladder("staged", {"placement": "table", "arrangement": "staged"}, (
+    {"occlusion": 0.0, "distractors": [0, 1]},
+    {"occlusion": 0.25, "distractors": [0, 2]},
+    {"occlusion": 0.5, "distractors": [0, 2]},
+    {"occlusion": 0.75, "distractors": [1, 2]},
+    {"occlusion": 1.0, "distractors": [1, 3]},
+), ((0.11, 0.03), (0.12, 0.00), (0.14, 0.00), (0.22, 0.02), (0.25, 0.00)),
+    "objects set out on the table, the tall ones behind the short ones")
+# Staged scenes of the ycbv preset had 3 % of their instances below 0.5 visible for 47 % below
+# 0.9, physics piles 14-20 % for 40-48 %: a target at most this ratio apart is staged.
+STAGED_DEEP_RATIO = 0.2
 
 
 @dataclass
@@ -191,36 +217,45 @@ def _error(shares: tuple, target: tuple) -> float:
     return sum(abs(a - b) for a, b in zip(shares, target))
 
 
-def add_occlusion(fit: Fitted, target: tuple, level: int, shares: tuple, how: str):
-    """Put placement "physics" and the keys of ``OCCLUSION_LADDER[level]`` (which gave or is
-    taken to give ``shares``) into ``fit`` for the target ``shares``."""
+def ladder_for(target: tuple) -> Ladder:
+    """`STAGED` when the ``target`` shares (below 0.9, below 0.5) have at most
+    `STAGED_DEEP_RATIO` deeply hidden instances for each partly hidden one, else `PILES`."""
+    return STAGED if target[1] <= STAGED_DEEP_RATIO * target[0] else PILES
+
+
+def add_occlusion(fit: Fitted, target: tuple, ladder: Ladder, level: int, shares: tuple, how: str):
+    """Put the keys of ``ladder`` at ``level`` (which gave or is taken to give ``shares``) into
+    ``fit`` for the target ``shares``."""
     below = " and ".join(f"{v}" for v in VISIBLE_BELOW)
-    fit.settings["placement"], fit.comments["placement"] = "physics", "objects settle on and against each other"
-    for key, value in OCCLUSION_LADDER[level].items():
-        fit.settings[key] = value
-        fit.comments[key] = f"with occlusion: level {level} of the occlusion ladder"
+    name = f"level {level} of the {ladder.name} occlusion ladder"
+    for key, value in ladder.base.items():
+        fit.settings[key], fit.comments[key] = value, f"{ladder.placement} ({ladder.name})"
+    for key, value in ladder.levels[level].items():
+        fit.settings[key], fit.comments[key] = value, f"with occlusion: {name}"
     fit.comments["occlusion"] = (f"target {_shares_text(target)} of the instances below {below} visible; "
-                                 f"level {level} of 0-{len(OCCLUSION_LADDER) - 1}: {_shares_text(shares)} ({how})")
-    fit.rows.append((f"visible below {below}", _shares_text(target), f"{_shares_text(shares)} (level {level})"))
+                                 f"{name} (0-{len(ladder.levels) - 1}): {_shares_text(shares)} ({how})")
+    fit.rows.append((f"visible below {below}", _shares_text(target),
+                     f"{_shares_text(shares)} ({ladder.name}, level {level})"))
 
 
-def nominal_level(target: tuple) -> int:
-    """The level whose `NOMINAL` shares are closest to the ``target`` shares."""
-    return min(range(len(OCCLUSION_LADDER)), key=lambda k: _error(NOMINAL[k], target))
+def nominal_level(ladder: Ladder, target: tuple) -> int:
+    """The level of ``ladder`` whose nominal shares are closest to the ``target`` shares."""
+    return min(range(len(ladder.levels)), key=lambda k: _error(ladder.nominal[k], target))
 
 
-def calibrate(settings: dict, target: tuple, library, scenes: int, trials: int, seed: int = 0, workers: int = 1,
-              notify=None) -> tuple:
-    """(level, its measured shares, [(level, shares) of every trial]): bisection over the
-    ladder on the share below 0.9 visible, ``trials`` batches of ``scenes`` scenes of
-    ``settings`` (keys of `SceneSettings`) plus a level, generated with ``seed`` in a
-    temporary folder (their keypoints selected once); the level closest to ``target`` wins."""
+def calibrate(settings: dict, ladder: Ladder, target: tuple, library, scenes: int, trials: int, seed: int = 0,
+              workers: int = 1, notify=None) -> tuple:
+    """(level, its measured shares, [(level, shares) of every trial]): bisection over
+    ``ladder`` on the share below 0.9 visible, ``trials`` batches of ``scenes`` scenes of
+    ``settings`` (keys of `SceneSettings`) plus the ladder's keys at a level, generated with
+    ``seed`` in a temporary folder (their keypoints selected once); the level closest to
+    ``target`` wins."""
     from kpgen.datasets.generate import Job, generate
     from kpgen.datasets.synth import settings_from_dict
 
     notify = notify or (lambda line: None)
     tried = []
-    low, high = 0, len(OCCLUSION_LADDER) - 1
+    low, high = 0, len(ladder.levels) - 1
     with tempfile.TemporaryDirectory(prefix="kpgen-fit-config-") as work:
         keypoints = Path(work) / "keypoints"
         keypoints.mkdir()
@@ -229,7 +264,8 @@ def calibrate(settings: dict, target: tuple, library, scenes: int, trials: int, 
             out = Path(work) / f"level-{level}"
             out.mkdir()
             (out / "keypoints").symlink_to(keypoints)
-            scene_settings = settings_from_dict({**settings, **OCCLUSION_LADDER[level]}, "fitted settings")
+            scene_settings = settings_from_dict({**settings, **ladder.base, **ladder.levels[level]},
+                                                "fitted settings")
             generate(Job(library=Path(library), out=out, num_scenes=scenes, settings=scene_settings, seed=seed,
                          shard_size=scenes, workers=workers))
             dataset = Dataset(out)
@@ -245,21 +281,22 @@ def calibrate(settings: dict, target: tuple, library, scenes: int, trials: int, 
 
 def fit_config(folder, library=None, calibrate_scenes: int = 12, calibrate_trials: int = 3, seed: int = 0,
                workers: int = 1, notify=None) -> Fitted:
-    """The `Fitted` settings imitating the dataset ``folder``; the occlusion level calibrated on
-    the object ``library`` when given (`calibrate`), else chosen by its `NOMINAL` shares."""
+    """The `Fitted` settings imitating the dataset ``folder``; the occlusion ladder chosen by
+    `ladder_for`, its level calibrated on the object ``library`` when given (`calibrate`), else
+    chosen by its nominal shares."""
     target = measure(folder)
     fit = geometry(target)
     shares = target.shares()
+    ladder = ladder_for(shares)
     if library is None:
-        level = nominal_level(shares)
-        add_occlusion(fit, shares, level, NOMINAL[level],
-                      f"nominal, default ladder without --objects: measured on {NOMINAL_SOURCE}")
+        level = nominal_level(ladder, shares)
+        add_occlusion(fit, shares, ladder, level, ladder.nominal[level],
+                      f"nominal, without --objects: measured on {NOMINAL_SOURCE}")
     else:
-        base = {**fit.settings, "placement": "physics"}
-        level, measured, tried = calibrate(base, shares, library, calibrate_scenes, calibrate_trials, seed, workers,
-                                           notify)
+        level, measured, tried = calibrate(fit.settings, ladder, shares, library, calibrate_scenes, calibrate_trials,
+                                           seed, workers, notify)
         trials_text = ", ".join(f"{k}: {_shares_text(s)}" for k, s in tried)
-        add_occlusion(fit, shares, level, measured,
+        add_occlusion(fit, shares, ladder, level, measured,
                       f"calibrated on {calibrate_scenes} scenes of {library}; tried {trials_text}")
     return fit
 

@@ -153,11 +153,13 @@ def test_written_config_is_read_by_scenes_generate_settings(ycbv, tmp_path):
     fit = fit_config.fit_config(ycbv)
     fit_config.write_config(fit, out, ycbv)
     settings = settings_from_dict(_read_config(out), out)
-    assert settings.placement == "physics"
+    # the five frames: half the instances partly hidden, none below 0.5 visible: staged, not piled
+    assert (settings.placement, settings.arrangement) == ("table", "staged")
     assert list(settings.intrinsics) == fit.settings["intrinsics"]
     assert list(settings.camera_distance) == fit.settings["camera_distance"]
-    assert list(settings.occluders) == fit_config.OCCLUSION_LADDER[fit_config.nominal_level(
-        fit_config.visible_shares(fit_config.measure(ycbv).visib_fract))]["occluders"]
+    shares = fit_config.visible_shares(fit_config.measure(ycbv).visib_fract)
+    assert settings.occlusion == fit_config.STAGED.levels[fit_config.nominal_level(fit_config.STAGED, shares)][
+        "occlusion"]
     assert [p.name for p in tmp_path.iterdir()] == ["preset.toml"]  # no temporary file left
 
 
@@ -200,8 +202,9 @@ def test_calibration_on_a_library_is_reproduced_by_the_written_config(table_scen
     assert result.exit_code == 0, result.output
     assert result.stderr.count("kpgen: calibration: level") == 2
     written = tomllib.loads(out.read_text())
-    level = next(k for k, rung in enumerate(fit_config.OCCLUSION_LADDER) if rung["occluders"] == written["occluders"])
-    assert written["occlusion"] == fit_config.OCCLUSION_LADDER[level]["occlusion"]
+    ladder = fit_config.ladder_for(fit_config.measure(table_scenes).shares())
+    assert {key: written[key] for key in ladder.base} == ladder.base
+    level = next(k for k, rung in enumerate(ladder.levels) if all(written[key] == v for key, v in rung.items()))
     assert f"calibrated on 2 scenes of {lmo_library}" in out.read_text()
     again = tmp_path / "again"
     made = CliRunner().invoke(main, ["scenes", "generate", "--objects", str(lmo_library), "--out", str(again),
@@ -209,4 +212,14 @@ def test_calibration_on_a_library_is_reproduced_by_the_written_config(table_scen
     assert made.exit_code == 0, made.output
     shares = fit_config.visible_shares(stats.scene_values(again).array("visib_fract"))
     row = next(line for line in result.stdout.splitlines() if line.startswith("visible below"))
-    assert row.endswith(f"{fit_config._shares_text(shares)} (level {level})")
+    assert row.endswith(f"{fit_config._shares_text(shares)} ({ladder.name}, level {level})")
+
+
+def test_the_ladder_follows_how_deeply_the_target_hides_its_objects():
+    # LM-O test scene 2 (issue 13): 54 % below 0.9 visible, 18 % below 0.5: piles
+    assert fit_config.ladder_for((0.54, 0.18)) is fit_config.PILES
+    # YCB-Video's ycbv_mini frames: 50 % and none: staged
+    assert fit_config.ladder_for((0.50, 0.0)) is fit_config.STAGED
+    for ladder in (fit_config.PILES, fit_config.STAGED):  # least occluded first
+        below_09 = [shares[0] for shares in ladder.nominal]
+        assert below_09 == sorted(below_09) and len(ladder.nominal) == len(ladder.levels)
