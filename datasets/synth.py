@@ -4,7 +4,7 @@ A sample is a pure function of the settings, the object library and its seed: th
 split into independent streams for the scene layout, the lights, the background and the
 sensor, so the same seed always gives the same bytes, in whichever process it is made.
 
-Two placement modes:
+Three placement modes:
 - "table": objects rest on a textured table plane in one of their stable orientations
   (trimesh's quasi-static stable poses of the convex hull) with a random yaw; footprints
   never overlap, so objects never interpenetrate. The camera looks down at the table from a
@@ -401,11 +401,10 @@ def _table_layout(assets, models, settings, K, width, height, rng):
     axes = distance * np.column_stack([[-towards[1], towards[0]], towards]) * [half_width, half_depth]
     scale = min(1.0, packing / (half_width * distance))
     outlines = [None] * len(placed)  # on the table, once placed
-    order = range(len(placed)) if settings.arrangement == "scatter" else np.argsort([-p[4] for p in placed],
-                                                                                     kind="stable")
-    for k in order:
+    staged = settings.arrangement == "staged"
+    for k in np.argsort([-p[4] for p in placed], kind="stable") if staged else range(len(placed)):
         model, world, centre, outline, _ = placed[k]
-        aim = None if settings.arrangement == "scatter" else _staging_aim(outlines, outline, towards, scale * axes[:, 1])
+        aim = _staging_aim(outlines, outline, towards, scale * axes[:, 1]) if staged else None
         spot, scale = _free_spot(outlines, outline, axes, scale, rng, aim)
         if spot is not None:
             world[:2, 3] += spot - centre
