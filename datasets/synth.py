@@ -246,13 +246,32 @@ class SceneAssets:
     tables: list
     backgrounds: list
     stable: dict = field(default_factory=dict)
+    hulls: dict = field(default_factory=dict)
+    footprints: dict = field(default_factory=dict)
+
+    def hull(self, model) -> trimesh.Trimesh:
+        """The convex hull of ``model``, computed on first use."""
+        if id(model) not in self.hulls:
+            self.hulls[id(model)] = trimesh.Trimesh(model.vertices, model.faces, process=False).convex_hull
+        return self.hulls[id(model)]
+
+    def footprint(self, model, rest: int) -> tuple:
+        """((F,2) metres, counter-clockwise: the outline of ``model`` on the table in its stable
+        pose ``rest``; its height there, m), computed for all its poses on first use."""
+        if id(model) not in self.footprints:
+            vertices = np.array(self.hull(model).vertices)
+            found = []
+            for T in self.stable_poses(model)[0]:
+                points = vertices @ T[:3, :3].T + T[:3, 3]
+                found.append((convex_outline(points[:, :2]), float(np.ptp(points[:, 2]))))
+            self.footprints[id(model)] = found
+        return self.footprints[id(model)][rest]
 
     def stable_poses(self, model):
-        """(transforms (P,4,4), probabilities (P,)) that rest ``model`` on z = 0."""
+        """(transforms (P,4,4), probabilities (P,)) that rest ``model`` on z = 0; computed on
+        first use (a second or so for a detailed mesh), the same in every process."""
         if id(model) not in self.stable:
-            mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)
-            hull = mesh.convex_hull
-            transforms, probabilities = trimesh.poses.compute_stable_poses(hull, n_samples=1)
+            transforms, probabilities = trimesh.poses.compute_stable_poses(self.hull(model), n_samples=1)
             self.stable[id(model)] = (transforms, probabilities / probabilities.sum())
         return self.stable[id(model)]
 
@@ -266,11 +285,7 @@ def make_assets(objects: dict, settings: SceneSettings, seed: int) -> SceneAsset
     if not backgrounds:
         _, width, height = settings.camera()
         backgrounds = [procedural_image(rng, height * 5 // 4, width * 5 // 4) for _ in range(12)]
-    assets = SceneAssets(objects, distractors, tables, backgrounds)
-    if settings.placement == "table":
-        for model in [*objects.values(), *distractors]:
-            assets.stable_poses(model)
-    return assets
+    return SceneAssets(objects, distractors, tables, backgrounds)
 
 
 def _distractor(rng, index: int):
@@ -379,15 +394,16 @@ def _table_layout(assets, models, settings, K, width, height, rng):
     distance range) until that fits. An object that finds no free spot widens the ellipse,
     up to the whole view; one that finds none even then is left out.
     """
-    placed = []  # [model, world pose, footprint centre xy, footprint outline, height]
+    placed = []  # [model, world pose, footprint centre xy, footprint outline around it, height]
     for model in models:
         transforms, probabilities = assets.stable_poses(model)
-        rest = transforms[int(rng.choice(len(transforms), p=probabilities))]
-        yaw = to_homogeneous(Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)).as_matrix(), np.zeros(3))
-        world = yaw @ rest
-        points = model.vertices @ world[:3, :3].T + world[:3, 3]
-        centre = (points[:, :2].max(axis=0) + points[:, :2].min(axis=0)) / 2
-        placed.append([model, world, centre, convex_outline(points[:, :2] - centre), np.ptp(points[:, 2])])
+        rest = int(rng.choice(len(transforms), p=probabilities))
+        yaw = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)).as_matrix()
+        world = to_homogeneous(yaw, np.zeros(3)) @ transforms[rest]
+        outline, tall = assets.footprint(model, rest)
+        outline = outline @ yaw[:2, :2].T
+        centre = (outline.max(axis=0) + outline.min(axis=0)) / 2
+        placed.append([model, world, centre, outline - centre, tall])
     radii = np.array([np.linalg.norm(p[3], axis=1).max() for p in placed])
     packing = max(radii.max(), np.sqrt((radii ** 2).sum()) * (2.2 - 1.8 * settings.occlusion))
     elevation = np.radians(rng.uniform(*settings.elevation_deg))
