@@ -10,13 +10,13 @@ from kpgen.errors import InputError
 PRESETS = {
     # LM-O test scene 2: 8 objects in a tight pile on a table, a Kinect at about 1 m (the ground
     # truth of its frames: 0.30-1.45 m, median 0.95 m). Low views and occluders in front give its
-    # occlusion: 24 scenes of the LM-O ape, can and duck (seeds 1 and 2) had 56 % of the
-    # instances below 0.9 visible (LM-O: 54 %), 23 % below 0.5 (18 %), median distance 0.94 m,
-    # 7.5 instances per frame (7.6).
+    # occlusion: 32 scenes each of two datasets (seeds 5 and 7) of the LM-O ape, can and duck
+    # had 59 % and 46 % of the instances below 0.9 visible (LM-O: 54 %), 21 % and 17 % below
+    # 0.5 (18 %), median distance 0.95 and 0.93 m, 7.5 and 7.4 instances per frame (7.6).
     "lmo": {
         "placement": "physics", "intrinsics": "linemod", "objects_per_scene": [7, 8], "repeats": True,
         "occlusion": 1.0, "distractors": [1, 3], "occluders": [4, 6], "camera_distance": [0.8, 1.1],
-        "elevation_deg": [15.0, 45.0],
+        "elevation_deg": [20.0, 50.0],
     },
     # YCB-Video: a few household objects set out side by side on a table, a Kinect at about
     # 1 m, 35 degrees above the table (the five ycbv_mini frames: 4 objects each, 50 % of the

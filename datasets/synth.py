@@ -52,6 +52,7 @@ PLACEMENTS = ("table", "floating", "physics")
 ARRANGEMENTS = ("scatter", "staged")
 STAGING_CANDIDATES = 10  # free spots drawn per staged object, the one nearest its aim is taken
 TABLE_SIZE_M = 2.4
+DISTRACTORS = 32  # the pool of distractor shapes per dataset: enough that its sizes average out
 
 
 @dataclass(frozen=True)
@@ -237,17 +238,24 @@ def _sensor_model(name: str, source="config") -> SensorModel:
 
 @dataclass
 class SceneAssets:
-    """Models and everything derived from them once per process: stable poses, distractors,
-    table tops and background images (the user's, or a pool of procedural ones).
-    ``objects`` maps object id to `ObjectModel`."""
+    """Models and everything derived from them once per process: stable poses and
+    distractors (made on first use), table tops and background images (the user's, or a
+    pool of procedural ones). ``objects`` maps object id to `ObjectModel`."""
 
     objects: dict
-    distractors: list
+    seed: int
     tables: list
     backgrounds: list
+    distractors: dict = field(default_factory=dict)
     stable: dict = field(default_factory=dict)
     hulls: dict = field(default_factory=dict)
     footprints: dict = field(default_factory=dict)
+
+    def distractor(self, index: int):
+        """Distractor ``index`` of the pool of `DISTRACTORS`, made from the seed on first use."""
+        if index not in self.distractors:
+            self.distractors[index] = _distractor(np.random.default_rng([self.seed, 2, index]), index)
+        return self.distractors[index]
 
     def hull(self, model) -> trimesh.Trimesh:
         """The convex hull of ``model``, computed on first use."""
@@ -279,13 +287,12 @@ class SceneAssets:
 def make_assets(objects: dict, settings: SceneSettings, seed: int) -> SceneAssets:
     """The per-dataset pools, drawn from ``seed`` (so every process builds the same ones)."""
     rng = np.random.default_rng([seed, 1])
-    distractors = [_distractor(rng, i) for i in range(8)]
     tables = [_table(rng, i) for i in range(4)]
     backgrounds = _background_images(settings.backgrounds)
     if not backgrounds:
         _, width, height = settings.camera()
         backgrounds = [procedural_image(rng, height * 5 // 4, width * 5 // 4) for _ in range(12)]
-    return SceneAssets(objects, distractors, tables, backgrounds)
+    return SceneAssets(objects, seed, tables, backgrounds)
 
 
 def _distractor(rng, index: int):
@@ -361,13 +368,9 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) 
     if not settings.repeats:
         count = min(count, len(ids))
     chosen = [int(i) for i in rng.choice(ids, size=count, replace=settings.repeats)]
-    distractors = [assets.distractors[int(i)] for i in
-                   rng.integers(0, len(assets.distractors), int(rng.integers(settings.distractors[0],
-                                                                             settings.distractors[1] + 1)))]
+    distractors = _drawn_distractors(assets, settings.distractors, rng)
     if settings.placement == "physics":
-        occluders = [assets.distractors[int(i)] for i in
-                     rng.integers(0, len(assets.distractors), int(rng.integers(settings.occluders[0],
-                                                                               settings.occluders[1] + 1)))]
+        occluders = _drawn_distractors(assets, settings.occluders, rng)
         distractors += occluders
     models = [assets.objects[i] for i in chosen] + distractors
     if settings.placement == "physics":
@@ -383,6 +386,12 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) 
     objects = [(i, assets.objects[i], p) for i, p in zip(chosen, poses[:count]) if p is not None]
     others = [(m, p) for m, p in others if p is not None]
     return Scene(objects, others, K, width, height)
+
+
+def _drawn_distractors(assets: SceneAssets, counts: tuple, rng) -> list:
+    """Models of a number in ``counts`` (low, high) of distractors drawn from the pool."""
+    count = int(rng.integers(counts[0], counts[1] + 1))
+    return [assets.distractor(int(i)) for i in rng.integers(0, DISTRACTORS, count)]
 
 
 def _table_layout(assets, models, settings, K, width, height, rng):
