@@ -1,7 +1,8 @@
 """Scene presets against the real test sets they imitate: occlusion, distance, clutter.
 
 Per preset, ``--scenes`` scenes of the preset (seed 5) and, the baseline, as many of the
-default settings (same seed, same objects), full size (640x480), one worker:
+default settings (same seed, same objects), full size (640x480), one worker (for their speed,
+see bench_scenes.py):
 
 - ``ycbv``: the four ``ycbv_mini`` objects (ids of YCB-Video's classes.txt), against the five
   real ``ycbv_mini`` frames, imported with ``from-ycbv`` and measured by the same code
@@ -13,7 +14,7 @@ default settings (same seed, same objects), full size (640x480), one worker:
 
 Tolerances (issue 13): share below 0.9 visible within 10 points, below 0.5 within 7, median
 distance within 10 %, instances per frame within 1. Prints a table, whether each figure is
-within, the seconds per scene, and one JSON line.
+within, and one JSON line.
 
     python benchmarks/bench_presets.py [--scenes 96] [--presets ycbv,lmo] [--keep DIR]
 """
@@ -22,7 +23,6 @@ import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,9 +41,9 @@ def lmo_library(root: Path) -> Path:
     return path
 
 
-def generated(library: Path, out: Path, settings: dict, scenes: int, keypoints: Path) -> tuple:
-    """(summary of `dataset_stats`, seconds per scene) of ``scenes`` scenes of ``settings``;
-    keypoints selected into ``keypoints`` once and reused."""
+def generated(library: Path, out: Path, settings: dict, scenes: int, keypoints: Path) -> dict:
+    """The summary of `dataset_stats` of ``scenes`` scenes of ``settings``; keypoints selected
+    into ``keypoints`` once and reused."""
     import shutil
 
     from kpgen.datasets.generate import Job, generate
@@ -53,13 +53,11 @@ def generated(library: Path, out: Path, settings: dict, scenes: int, keypoints: 
     out.mkdir(parents=True)
     if keypoints.is_dir():
         shutil.copytree(keypoints, out / "keypoints")
-    start = time.perf_counter()
     generate(Job(library=library, out=out, num_scenes=scenes, settings=settings_from_dict(settings), seed=5,
                  shard_size=scenes, workers=1))
-    seconds = (time.perf_counter() - start) / scenes
     if not keypoints.is_dir():
         shutil.copytree(out / "keypoints", keypoints)
-    return dataset_stats(scene_values(out))["summary"], seconds
+    return dataset_stats(scene_values(out))["summary"]
 
 
 def within(name: str, got: float, target: float) -> bool:
@@ -86,8 +84,8 @@ def main():
         folder = root / name
         folder.mkdir(parents=True)
         library, keypoints = (write_library if name == "ycbv" else lmo_library)(folder), folder / "keypoints"
-        found, seconds = generated(library, folder / "preset", preset(name), args.scenes, keypoints)
-        default, default_seconds = generated(library, folder / "defaults", {}, args.scenes, keypoints)
+        found = generated(library, folder / "preset", preset(name), args.scenes, keypoints)
+        default = generated(library, folder / "defaults", {}, args.scenes, keypoints)
         if name == "ycbv":
             target = dataset_stats(scene_values(import_real(folder, keypoints)))["summary"]
         else:
@@ -95,16 +93,13 @@ def main():
         for key in TOLERANCES:
             rows.append({"preset": name, "figure": key, "real": round(target[key], 3), "preset_value": round(found[key], 3),
                          "defaults": round(default[key], 3), "within": within(key, found[key], target[key])})
-        rows.append({"preset": name, "figure": "seconds_per_scene", "preset_value": round(seconds, 3),
-                     "defaults": round(default_seconds, 3)})
     print(f"{args.scenes} scenes per setting (seed 5), 640x480, 1 worker")
     print(f"{'preset':<6} {'figure':<26} {'real':>6} {'preset':>7} {'defaults':>8}  within")
     for row in rows:
-        real = f"{row['real']:>6.3f}" if "real" in row else f"{'':>6}"
-        mark = {True: "yes", False: "NO"}.get(row.get("within"), "")
-        print(f"{row['preset']:<6} {row['figure']:<26} {real} {row['preset_value']:>7.3f} {row['defaults']:>8.3f}  {mark}")
+        print(f"{row['preset']:<6} {row['figure']:<26} {row['real']:>6.3f} {row['preset_value']:>7.3f} "
+              f"{row['defaults']:>8.3f}  {'yes' if row['within'] else 'NO'}")
     print(json.dumps({"benchmark": "presets", "scenes": args.scenes, "rows": rows,
-                      "all_within": all(r["within"] for r in rows if "within" in r)}))
+                      "all_within": all(r["within"] for r in rows)}))
 
 
 if __name__ == "__main__":
