@@ -77,7 +77,7 @@ STAGED = Ladder("staged", {"placement": "table", "arrangement": "staged"}, (
     {"occlusion": 1.0, "distractors": [1, 3]},
 ), ((0.11, 0.03), (0.12, 0.00), (0.14, 0.00), (0.22, 0.02), (0.25, 0.00)),
     "objects set out on the table, the tall ones behind the short ones")
-# Staged scenes of the ycbv preset had 3 % of their instances below 0.5 visible for 47 % below
+# Staged scenes of the ycbv preset had 3 % of their instances below 0.5 visible for 45 % below
 # 0.9, physics piles 14-20 % for 40-48 %: a target at most this ratio apart is staged.
 STAGED_DEEP_RATIO = 0.2
 
