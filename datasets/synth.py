@@ -304,9 +304,10 @@ def _distractor(rng, index: int):
     elif kind == 1:
         mesh = trimesh.creation.cylinder(radius=size * rng.uniform(0.15, 0.5), height=size, sections=48)
     elif kind == 2:
-        mesh = trimesh.creation.icosphere(subdivisions=3, radius=size / 2)
+        # round shapes coarse enough that the stable poses of their hulls take a fraction of a second
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=size / 2)
     else:
-        mesh = trimesh.creation.capsule(height=size * 0.6, radius=size * rng.uniform(0.15, 0.35))
+        mesh = trimesh.creation.capsule(height=size * 0.6, radius=size * rng.uniform(0.15, 0.35), count=[12, 12])
     mesh = mesh.subdivide_to_size(size / 24, max_iter=6)
     image = procedural_image(rng, 256, 256)
     v = mesh.vertices - mesh.vertices.min(axis=0)
