@@ -10,8 +10,8 @@ from kpgen.errors import InputError
 PRESETS = {
     # LM-O test scene 2: 8 objects in a tight pile on a table, a Kinect at about 1 m (the ground
     # truth of its frames: 0.30-1.45 m, median 0.95 m). Low views and occluders in front give its
-    # occlusion: 96 scenes of the LM-O ape, can and duck (seed 5, bench_presets.py) had 55 % of
-    # the instances below 0.9 visible (LM-O: 54 %), 21 % below 0.5 (18 %), median distance
+    # occlusion: 96 scenes of the LM-O ape, can and duck (seed 5, bench_presets.py) had 53 % of
+    # the instances below 0.9 visible (LM-O: 54 %), 23 % below 0.5 (18 %), median distance
     # 0.95 m (0.95), 7.6 instances per frame (7.6); 32 scenes at half size of another dataset
     # (seed 7) 46 % and 17 %.
     "lmo": {
