@@ -11,15 +11,16 @@ Three placement modes:
   random azimuth, an elevation and a distance drawn from their ranges.
 - "floating": objects float in the view frustum at random orientations; bounding spheres
   never overlap.
+- "physics": objects and distractors are dropped in a random orientation over a disk of the
+  table and settle with a rigid-body simulation (`kpgen.datasets.physics`), so they lean on
+  and lie on each other; ``occluders`` more distractors fall between the camera and the pile.
+  Slower (a simulation per scene) and needs pybullet.
+
 ``occlusion`` in [0,1] packs the objects tighter (table: a smaller part of the table;
 floating: a smaller window of the image), which makes them hide each other more.
 ``arrangement`` "staged" (table only) sets the objects out as a person does for a camera,
 as in YCB-Video: the tallest first, at the back, each next one as close in front of those
 already there as it fits, so that they hide each other in part but seldom wholly.
-- "physics": objects and distractors are dropped in a random orientation over a disk of the
-  table and settle with a rigid-body simulation (`kpgen.datasets.physics`), so they lean on
-  and lie on each other; ``occluders`` more distractors fall between the camera and the pile.
-  Slower (a simulation per scene) and needs pybullet.
 """
 
 from dataclasses import asdict, dataclass, field, fields

@@ -156,9 +156,6 @@ def prepare_output_dir(path) -> Path:
     return path
 
 
-# -- images -------------------------------------------------------------------------------
-
-
 def toml_value(value) -> str:
     """The TOML literal of a bool, integer, real number (inf and nan too), string or list of
     them (numpy scalars included), for the TOML files kpgen writes."""
@@ -176,6 +173,10 @@ def toml_value(value) -> str:
     if isinstance(value, str):
         return json.dumps(value)  # a JSON string is a TOML basic string
     return "[" + ", ".join(toml_value(v) for v in value) + "]"
+
+
+
+# -- images -------------------------------------------------------------------------------
 
 
 def image_size(path) -> tuple:
