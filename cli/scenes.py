@@ -53,7 +53,8 @@ def scenes():
 @click.option("--num-shards", default=1, show_default=True, type=click.IntRange(min=1))
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--config", type=click.Path(path_type=Path), help="Scene settings (TOML); its keys override --preset's.")
-@click.option("--preset", help="Scene settings imitating a test set: lmo or ycbv (physics placement, needs pybullet).")
+@click.option("--preset", help="Scene settings imitating a test set: lmo (physics piles, needs pybullet) or ycbv "
+                                   "(objects staged on a table).")
 @click.option("--gl", default="egl", show_default=True, type=click.Choice(["egl", "osmesa"]))
 def generate_command(library, out, num_scenes, shard_size, workers, shard_index, num_shards, seed, config, preset,
                      gl):

@@ -1,6 +1,10 @@
 """Placement "table": footprints never overlap, every object that fits is placed, and the
 "staged" arrangement puts the tall objects behind the short ones, as YCB-Video's scenes are."""
 
+import json
+import subprocess
+import sys
+
 import cv2
 import numpy as np
 import pytest
@@ -11,6 +15,7 @@ from kpgen.errors import InputError
 from kpgen.geometry import convex_outline, invert, outlines_apart
 from kpgen.mesh import load_model, model_from_trimesh
 from kpgen.datasets.presets import preset
+from kpgen.datasets.shards import Dataset
 from kpgen.datasets.synth import make_assets, render_sample, sample_scene, settings_from_dict
 
 YCBV_MODELS = ASSETS / "ycbv_mini" / "models"
@@ -121,3 +126,21 @@ def test_ycbv_preset_hides_objects_in_part_but_seldom_wholly(renderer):
     assert len(visible) == 12 * 4
     assert 0.3 <= np.mean(visible < 0.9) <= 0.7
     assert np.mean(visible < 0.5) <= 0.1
+
+
+def test_generate_with_the_ycbv_preset_from_bare_meshes(tmp_path):
+    """A new user's first run: the built-in example meshes, no keypoint files, --preset ycbv."""
+    meshes, out = tmp_path / "meshes", tmp_path / "ds"
+    kpgen = [sys.executable, "-m", "kpgen.cli.main"]
+    assert subprocess.run([*kpgen, "examples", meshes], capture_output=True).returncode == 0
+    config = tmp_path / "small.toml"
+    config.write_text(f"intrinsics = {SMALL_YCB_CAMERA}\n")
+    done = subprocess.run([*kpgen, "scenes", "generate", "--objects", meshes, "--out", out, "--num-scenes", "2",
+                           "--preset", "ycbv", "--config", config], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    settings = json.loads((out / "manifest.json").read_text())["settings"]
+    assert (settings["placement"], settings["arrangement"], settings["occlusion"]) == ("table", "staged", 1.0)
+    assert all((out / "keypoints" / f"{name}_8_kps.txt").is_file() for name in ("box", "can"))  # selected
+    dataset = Dataset(out)
+    assert len(dataset) == 2
+    assert [int((dataset.read(i).obj_id >= 0).sum()) for i in range(2)] == [2, 2]  # both objects, no repeats
