@@ -71,7 +71,7 @@ def oracle_auc(test: Path) -> dict:
     from kpgen.model import metrics
     from kpgen.model.config import FFB6DConfig
     from kpgen.model.estimate import estimate_poses, keypoint_table, oracle_outputs
-    from kpgen.model.evaluate import frame_ids, library, score_frame
+    from kpgen.model.evaluate import estimate_dict, frame_ids, library, score_frame
     from kpgen.model.inputs import pipeline_config
 
     dataset = Dataset(test)
@@ -83,8 +83,7 @@ def oracle_auc(test: Path) -> dict:
         item = inputs[index]
         outputs = oracle_outputs(item["labels"], item["keypoint_offset"], item["center_offset"],
                                  max(models) + 1)
-        estimates = [{"obj_id": e.obj_id, "R": e.R, "t": e.t, "voted": e.voted}
-                     for e in estimate_poses(item["points"][:, :3], *outputs, table, min_points=10)]
+        estimates = [estimate_dict(e) for e in estimate_poses(item["points"][:, :3], *outputs, table, min_points=10)]
         records += score_frame(frame, dataset[index], estimates, models)
     return metrics.per_object_table(records)["all"]
 

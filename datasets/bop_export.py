@@ -211,6 +211,8 @@ def _export_image(scene_dir: Path, im_id: int, sample, models: dict, renderer) -
         write_image(scene_dir / "mask_visib" / f"{stem}_{k:06d}.png", visib.astype(np.uint8) * 255)
         px_visib = int(visib.sum())
         visib_fract = px_visib / px_all if px_all else 0.0
+        if not px_visib:  # as calc_gt_info.py: the box of an instance is left out when none of it is seen
+            bbox_obj = [-1, -1, -1, -1]
         infos.append({"bbox_obj": bbox_obj, "bbox_visib": bop_bbox(visib), "px_count_all": px_all,
                       "px_count_valid": int((mask & (sample.depth > 0)).sum()), "px_count_visib": px_visib,
                       "visib_fract": visib_fract})

@@ -93,6 +93,25 @@ def check_same_library(expected: list, found: list, what: str, path):
                          f"({_names(expected)}), or other versions of the meshes", path)
 
 
+def check_sub_library(subset: list, library: list, what: str, path):
+    """`InputError` naming ``path`` (the ``what`` that holds ``library``) unless every object of
+    ``subset`` is one of ``library`` with the same id, mesh and keypoints: a test set of some of
+    a checkpoint's objects, as each YCB-Video test video is; the message names the object that
+    differs."""
+    known = {r.id: r for r in library}
+    for record in subset:
+        other = known.get(record.id)
+        if other is None:
+            problem = f"is not in the {what}'s library ({_names(library)})"
+        elif other.mesh_sha256 != record.mesh_sha256:
+            problem = f"has another mesh in the {what} (SHA-256 differs)"
+        elif other.keypoints.shape != record.keypoints.shape or not np.array_equal(other.keypoints, record.keypoints):
+            problem = f"has other keypoints in the {what}"
+        else:
+            continue
+        raise InputError(f"object {record.id}:{record.name} of the dataset {problem}", path)
+
+
 def _names(records) -> str:
     return ", ".join(f"{r.id}:{r.name}" for r in records)
 

@@ -5,8 +5,9 @@ fitting, optionally ICP; the same as ``kpgen predict``) or from any method's BOP
 frame is named by the (scene_id, im_id) its importer recorded in the manifest (each shard
 entry's "frames": BOP scene and image ids, YCB-Video video and frame numbers), else as `kpgen
 shards export-bop` names it: scene_id = shard index, im_id = sample index within the shard.
-Each ground-truth instance is matched to the unused estimate of its object with the nearest
-translation; an instance without one counts as a failure (infinite error).
+Estimates are paired with the ground-truth instances of their object as bop_toolkit pairs
+them (`kpgen.model.metrics.match_estimates`: by score, then lowest error); an instance
+without one counts as a failure (infinite error).
 
 Written to the output folder: ``table.json`` and ``table.txt`` (per object and overall:
 n, ADD-S AUC, ADD(S) AUC (VOCap, each with its exact area), ADD-0.1d, accuracy by visible
@@ -30,7 +31,7 @@ import numpy as np
 from kpgen.errors import InputError, Interrupted
 from kpgen.io import staged_outputs
 from kpgen.signals import raise_pending_stop, signal_of
-from kpgen.objects import check_same_library, records_from_json
+from kpgen.objects import check_sub_library, records_from_json
 from kpgen.datasets.shards import Dataset, frame_ids
 from kpgen.model import metrics, protocols
 
@@ -59,26 +60,35 @@ def library(dataset: Dataset) -> list:
 def score_frame(frame: tuple, sample, estimates: list, objects: dict, true_keypoints=None) -> list:
     """One record per ground-truth instance of ``sample``: obj_id, add, adds (m, inf when
     missed), symmetric, diameter, visib_fract, and keypoint_error (m) when the estimate
-    carries its votes and ``true_keypoints`` (M,K+1,3) are given. ``objects``: id ->
-    `ObjectRecord`."""
-    used, records = set(), []
-    for m, (obj_id, pose, visib) in enumerate(zip(sample.obj_id, sample.pose, sample.visib_fract)):
-        obj_id = int(obj_id)
-        info = objects[obj_id]
-        R_gt, t_gt = pose[:, :3].astype(np.float64), pose[:, 3].astype(np.float64)
-        candidates = [i for i, e in enumerate(estimates) if e["obj_id"] == obj_id and i not in used]
-        record = {"scene_id": frame[0], "im_id": frame[1], "obj_id": obj_id, "symmetric": info.symmetric,
-                  "diameter": info.diameter, "visib_fract": float(visib), "add": math.inf, "adds": math.inf}
-        if candidates:
-            best = min(candidates, key=lambda i: np.linalg.norm(estimates[i]["t"] - t_gt))
-            used.add(best)
-            e = estimates[best]
-            points = info.model_points()
-            record["add"] = metrics.add(e["R"], e["t"], R_gt, t_gt, points)
-            record["adds"] = metrics.adds(e["R"], e["t"], R_gt, t_gt, points)
-            if true_keypoints is not None and e.get("voted") is not None:
-                record["keypoint_error"] = metrics.keypoint_error(e["voted"], true_keypoints[m])
-        records.append(record)
+    carries its votes and ``true_keypoints`` (M,K+1,3) are given. ``estimates``: dicts with
+    obj_id, R, t, score (and voted); ``objects``: id -> `ObjectRecord`.
+
+    Estimates and instances of an object are paired by `metrics.match_estimates` for each error
+    on its own (ADD by ADD, ADD-S by ADD-S, as bop_toolkit does per error type); the keypoint
+    error is that of the estimate paired by ADD(S)."""
+    records = [{"scene_id": frame[0], "im_id": frame[1], "obj_id": int(o), "symmetric": objects[int(o)].symmetric,
+                "diameter": objects[int(o)].diameter, "visib_fract": float(v), "add": math.inf, "adds": math.inf}
+               for o, v in zip(sample.obj_id, sample.visib_fract)]
+    for obj_id in sorted(set(int(o) for o in sample.obj_id)):
+        mine = [e for e in estimates if e["obj_id"] == obj_id]
+        if not mine:
+            continue
+        gts = [m for m, o in enumerate(sample.obj_id) if int(o) == obj_id]
+        points = objects[obj_id].model_points()
+        scores = [e["score"] for e in mine]
+        errors = {name: np.array([[error(e["R"], e["t"], sample.pose[m][:, :3], sample.pose[m][:, 3], points)
+                                   for m in gts] for e in mine])
+                  for name, error in (("add", metrics.add), ("adds", metrics.adds))}
+        for name, table in errors.items():
+            for g, (m, e) in enumerate(zip(gts, metrics.match_estimates(table, scores))):
+                if e >= 0:
+                    records[m][name] = float(table[e, g])
+        if true_keypoints is None:
+            continue
+        by = "adds" if objects[obj_id].symmetric else "add"
+        for m, e in zip(gts, metrics.match_estimates(errors[by], scores)):
+            if e >= 0 and mine[e].get("voted") is not None:
+                records[m]["keypoint_error"] = metrics.keypoint_error(mine[e]["voted"], true_keypoints[m])
     return records
 
 
@@ -103,7 +113,7 @@ def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, options=None, progress
     dataset = Dataset(dataset_dir)
     selected, notes = evaluated_frames(dataset, protocol, keyframes)
     estimator = PoseEstimator.from_checkpoint(checkpoint, options or EstimatorOptions(), device)
-    check_same_library(library(dataset), estimator.records, "checkpoint", checkpoint)
+    check_sub_library(library(dataset), estimator.records, "checkpoint", checkpoint)
     frames, records = [], []
     try:
         for index, frame in selected:
@@ -113,7 +123,7 @@ def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, options=None, progress
             start = time.perf_counter()
             estimates = estimator.estimate(sample.rgb, depth_from_mm(sample.depth_filled), sample.K, source)
             seconds = time.perf_counter() - start
-            estimates = [_as_dict(e) for e in estimates]
+            estimates = [estimate_dict(e) for e in estimates]
             records += score_frame(frame, sample, estimates, estimator.objects,
                                    true_keypoints(sample, estimator.objects))
             frames.append({"scene_id": frame[0], "im_id": frame[1], "time": seconds,
@@ -125,7 +135,8 @@ def evaluate_checkpoint(checkpoint, dataset_dir, out_dir, options=None, progress
     return write_report(records, frames, estimator.objects, out_dir, protocol, reference, notes)
 
 
-def _as_dict(e) -> dict:
+def estimate_dict(e) -> dict:
+    """A `kpgen.model.estimate.Estimate` as `score_frame` takes it."""
     return {"obj_id": e.obj_id, "R": e.R, "t": e.t, "score": e.score, "voted": e.voted}
 
 

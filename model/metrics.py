@@ -2,16 +2,21 @@
 
 Poses are object to camera, metres: X_cam = R @ X_obj + t; R (3,3), t (3,). Model points
 (M,3) in the object frame, metres. Errors are in metres, accuracies and AUCs in percent.
+Each figure follows a published definition, named here and in its function:
 
-* ADD (Hinterstoisser et al. 2012): mean over model points x of |(R_e x + t_e) - (R_g x + t_g)|.
-* ADD-S (also ADI): mean over the points in the estimated pose of the distance to the nearest
-  point in the ground-truth pose (exact nearest neighbour, scipy cKDTree), the direction of
-  PoseCNN / PVN3D / FFB6D; ``from_gt=True`` takes the other direction, as bop_toolkit's ``adi``.
-* ADD(S): ADD-S for symmetric objects, ADD otherwise.
-* AUC of the accuracy-threshold curve up to 0.1 m, as in the YCB-Video evaluation (`auc`;
-  PoseCNN's VOCap by default, the exact area as ``method="exact"``; with few instances VOCap
-  overstates: one instance under 0.1 m scores 100, hence `AUC_MIN_INSTANCES`).
-* ADD-0.1d (LineMOD): the share of poses whose ADD(S) is below 10 % of the object diameter.
+* ADD (Hinterstoisser et al. 2012; bop_toolkit ``pose_error.add``, FFB6D ``cal_add_cuda``):
+  mean over the model points x of |(R_e x + t_e) - (R_g x + t_g)|.
+* ADD-S (bop_toolkit ``pose_error.adi``, FFB6D ``cal_adds_cuda``, PoseCNN's YCB-Video toolbox):
+  mean over the model points in the GROUND-TRUTH pose of the distance to the nearest model
+  point in the estimated pose (exact nearest neighbour).
+* ADD(S): ADD-S for symmetric objects, ADD otherwise (FFB6D's tables).
+* AUC of the accuracy-threshold curve up to 0.1 m: PoseCNN's ``VOCap`` as FFB6D's ``cal_auc``
+  calls it (`auc`); the exact area beside it (kpgen's, no reference); with few instances
+  VOCap overstates (one instance under 0.1 m scores 100), hence `AUC_MIN_INSTANCES`.
+* ADD-S < 2 cm (PoseCNN, FFB6D): the share strictly below 0.02 m (`accuracy_under`).
+* ADD-0.1d (LineMOD, FFB6D ``cal_lm_add``): the share strictly below 10 % of the diameter.
+* Several estimates or instances of one object in a frame: bop_toolkit's ``match_poses``
+  (`match_estimates`).
 """
 
 from __future__ import annotations
@@ -37,24 +42,43 @@ def _posed(R, t, points) -> np.ndarray:
 
 
 def add(R_est, t_est, R_gt, t_gt, points) -> float:
-    """ADD (m): mean distance between the model points (M,3) in the two poses."""
+    """ADD (m) as bop_toolkit's ``add`` defines it: the mean distance between the model points
+    (M,3) in the estimated and in the ground-truth pose."""
     return float(np.linalg.norm(_posed(R_est, t_est, points) - _posed(R_gt, t_gt, points), axis=1).mean())
 
 
-def adds(R_est, t_est, R_gt, t_gt, points, from_gt: bool = False) -> float:
-    """ADD-S (m): mean over the model points (M,3) in the estimated pose of the distance to the
-    nearest model point in the ground-truth pose (``from_gt``: from each ground-truth point to
-    the nearest estimated one). Exact nearest neighbours; ADD-S <= ADD always."""
+def adds(R_est, t_est, R_gt, t_gt, points) -> float:
+    """ADD-S (m) as bop_toolkit's ``adi`` and FFB6D's ``cal_adds_cuda`` define it: the mean,
+    over the model points (M,3) in the ground-truth pose, of the distance to the nearest model
+    point in the estimated pose. Exact nearest neighbours; ADD-S <= ADD always."""
     est, gt = _posed(R_est, t_est, points), _posed(R_gt, t_gt, points)
-    if from_gt:
-        est, gt = gt, est
-    dist, _ = cKDTree(gt).query(est, k=1)
+    dist, _ = cKDTree(est).query(gt, k=1)
     return float(dist.mean())
 
 
 def add_or_adds(R_est, t_est, R_gt, t_gt, points, symmetric: bool) -> float:
     """ADD(S) (m): `adds` for a symmetric object, `add` otherwise."""
     return (adds if symmetric else add)(R_est, t_est, R_gt, t_gt, points)
+
+
+def match_estimates(errors, scores) -> np.ndarray:
+    """Which estimate each ground-truth instance is scored with, as bop_toolkit's
+    ``match_poses`` pairs them: of E estimates of one object in one frame, the G with the
+    highest scores (E,) are taken in falling score order (ties in the given order), each
+    taking the unmatched instance of the lowest error (E,G) (ties: the lowest index).
+    Returns (G,) int the estimate index of each instance, -1 for none.
+
+    bop_toolkit matches anew at each error threshold, leaving unmatched an estimate whose
+    lowest error is not below it; this is its matching at an unbounded threshold, so that each
+    instance has one error for every threshold and curve. With at most one instance of an
+    object per frame (YCB-Video, LineMOD, LM-O) the two agree at every threshold."""
+    errors = np.asarray(errors, dtype=np.float64).reshape(len(scores), -1)
+    matched = np.full(errors.shape[1], -1)
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")[: errors.shape[1]]
+    for e in order:
+        free = np.flatnonzero(matched < 0)
+        matched[free[np.argmin(errors[e, free])]] = e
+    return matched
 
 
 def _errors(errors) -> np.ndarray:
@@ -104,15 +128,16 @@ def auc(errors, max_threshold: float = AUC_MAX_THRESHOLD, method: str = "vocap",
 
 
 def accuracy_under(errors, threshold: float) -> float:
-    """Percent of the errors (n,) strictly below ``threshold`` (same unit); NaN counts as a
-    miss; NaN for no errors (e.g. ADD-S < 0.02 m)."""
+    """Percent of the errors (n,) strictly below ``threshold`` (same unit), as PoseCNN's and
+    FFB6D's "ADD-S < 2 cm"; NaN counts as a miss; NaN for no errors."""
     e = _errors(errors)
     return float(100.0 * np.mean(e < threshold)) if e.size else float("nan")
 
 
 def add_01d(errors, diameter, fraction: float = 0.1) -> float:
-    """LineMOD ADD-0.1d: percent of ADD(S) errors (n,) m below ``fraction`` times the object
-    diameter (m; a scalar, or (n,) for errors of several objects)."""
+    """LineMOD ADD-0.1d as FFB6D's ``cal_lm_add``: percent of ADD(S) errors (n,) m strictly
+    below ``fraction`` times the object diameter (m; a scalar, or (n,) for errors of several
+    objects)."""
     e = _errors(errors)
     if e.size == 0:
         return float("nan")
@@ -120,7 +145,8 @@ def add_01d(errors, diameter, fraction: float = 0.1) -> float:
 
 
 def keypoint_error(voted, true) -> float:
-    """Mean distance (m) between voted (K,3) and true (K,3) keypoints."""
+    """Mean distance (m) between voted (K,3) and true (K,3) keypoints in the camera frame
+    (kpgen's own figure: FFB6D reports no keypoint error)."""
     v = np.asarray(voted, dtype=np.float64).reshape(-1, 3)
     g = np.asarray(true, dtype=np.float64).reshape(-1, 3)
     if v.shape != g.shape:
@@ -129,7 +155,9 @@ def keypoint_error(voted, true) -> float:
 
 
 def accuracy_by_visibility(errors_adds, visib_fract, bins: int = 10, threshold: float = 0.02) -> dict:
-    """Accuracy (percent of ADD-S errors below ``threshold`` m) per bin of visible fraction.
+    """Accuracy (percent of ADD-S errors strictly below ``threshold`` m, `accuracy_under`)
+    per bin of visible fraction, in the manner of FFB6D's and PVN3D's accuracy against
+    occlusion (kpgen's own bins: the papers publish no binning).
 
     errors_adds (n,) m, visib_fract (n,) in [0, 1]; ``bins`` equal bins of [0, 1], the last one
     closed. Returns dict: edges (bins+1,), accuracy (bins,) percent (NaN for an empty bin),

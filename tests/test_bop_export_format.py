@@ -262,7 +262,9 @@ def test_scene_gt_info_counts_fractions_and_boxes(export):
         assert entry["bbox_visib"] == bop_box(visib)
         # the whole silhouette, the part outside the image included
         assert abs(entry["px_count_all"] - int(whole.sum())) <= 2
-        assert np.abs(np.subtract(entry["bbox_obj"], bop_box(whole, offset))).max() <= 1
+        # calc_gt_info.py leaves the box of a wholly hidden instance at -1 (tested below)
+        seen_box = entry["bbox_obj"] if entry["px_count_visib"] else bop_box(mask)
+        assert np.abs(np.subtract(seen_box, bop_box(whole, offset))).max() <= 1
         assert entry["px_count_valid"] == (mask & (depth > 0)).sum() < mask.sum()
         expected = entry["px_count_visib"] / entry["px_count_all"] if entry["px_count_all"] else 0.0
         assert entry["visib_fract"] == pytest.approx(expected, rel=1e-12)
@@ -274,7 +276,7 @@ def test_scene_gt_info_counts_fractions_and_boxes(export):
             assert x + w >= W  # not clipped to the image
         else:
             assert entry["px_count_all"] == mask.sum()
-            assert entry["bbox_obj"] == bop_box(mask)
+            assert seen_box == bop_box(mask)
         if entry["px_count_visib"] == 0:
             seen["hidden"] += 1
             assert entry["visib_fract"] == 0.0 and entry["bbox_visib"] == [-1, -1, -1, -1]
@@ -283,8 +285,6 @@ def test_scene_gt_info_counts_fractions_and_boxes(export):
     assert seen == {"occluded": 2, "truncated": 1, "hidden": 1}
 
 
-@pytest.mark.xfail(strict=True, reason="bbox_obj of an instance with no visible pixel is its silhouette's box; "
-                                       "calc_gt_info.py (and BlenderProc) write [-1, -1, -1, -1] there")
 def test_bbox_obj_of_a_wholly_hidden_instance_is_minus_one_as_calc_gt_info_writes(export):
     """calc_gt_info.py computes bbox_obj only `if px_count_visib > 0` and leaves it
     [-1, -1, -1, -1] otherwise; box 2 of frame 2 (scene 1, image 0) is wholly hidden."""

@@ -12,7 +12,7 @@ from kpgen.datasets.ffb6d_input import FFB6DDataset
 from kpgen.datasets.shards import Dataset
 from kpgen.model import metrics
 from kpgen.model.estimate import estimate_poses, keypoint_table, oracle_outputs
-from kpgen.model.evaluate import evaluate_csv, frame_ids, library, score_frame
+from kpgen.model.evaluate import estimate_dict, evaluate_csv, frame_ids, library, score_frame
 from kpgen.model.inputs import pipeline_config
 from kpgen.model.config import FFB6DConfig
 from kpgen.model.train import TrainConfig, train
@@ -50,7 +50,7 @@ def test_the_oracle_reaches_add_below_1_mm_on_synthetic_scenes(scenes):
         seg, center, keypoints = oracle_outputs(item["labels"], item["keypoint_offset"], item["center_offset"],
                                                 n_classes=3)
         estimates = estimate_poses(item["points"][:, :3], seg, center, keypoints, table, min_points=10)
-        as_dicts = [{"obj_id": e.obj_id, "R": e.R, "t": e.t, "voted": e.voted} for e in estimates]
+        as_dicts = [estimate_dict(e) for e in estimates]
         for record, visib in zip(score_frame(frame, dataset[index], as_dicts, models), dataset[index].visib_fract):
             if visib > 0.5:
                 assert record["add"] < 0.001, record
@@ -139,4 +139,26 @@ def test_a_checkpoint_of_another_library_is_refused(scenes, tmp_path):
     manifest["objects"][0]["mesh_sha256"] = "0" * 64
     (other / "manifest.json").write_text(json.dumps(manifest))
     result = kpgen("eval", "--checkpoint", checkpoint, "--data", other, "--out", tmp_path / "e")
-    assert result.returncode == 2 and "another object library" in result.stderr
+    assert result.returncode == 2 and "object 1:box of the dataset has another mesh in the checkpoint" in result.stderr
+
+
+def test_a_checkpoint_scores_a_test_set_of_some_of_its_objects(scenes, tmp_path):
+    """As each YCB-Video test video shows some of the 21 objects: a dataset of the can alone
+    (id 2, as in the checkpoint's library of box and can) is scored; one whose can has
+    another id or other keypoints is refused, naming the object."""
+    data, checkpoint = scenes
+    library = data.parent / "library"
+    (library / "can_only.toml").write_text('[[object]]\nid = 2\nname = "can"\nmesh = "can.glb"\n')
+    only = scene_dataset(tmp_path / "can", library / "can_only.toml", 2, seed=6, intrinsics=CAMERA,
+                         objects_per_scene=[1, 1], camera_distance=[0.5, 0.8], distractors=[0, 0])
+    result = kpgen("eval", "--checkpoint", checkpoint, "--data", only, "--out", tmp_path / "eval")
+    assert result.returncode == 0, result.stderr
+    table = json.loads((tmp_path / "eval" / "table.json").read_text())
+    assert list(table["objects"]) == ["can"] and table["instances"] == 2
+    manifest = json.loads((only / "manifest.json").read_text())
+    for change, words in ((dict(id=3), "object 3:can of the dataset is not in the checkpoint's library (1:box, 2:can)"),
+                          (dict(keypoints=[[0.0, 0.0, 0.0]] * 8), "object 2:can of the dataset has other keypoints")):
+        (only / "manifest.json").write_text(json.dumps(dict(manifest, objects=[dict(manifest["objects"][0], **change)])))
+        result = kpgen("eval", "--checkpoint", checkpoint, "--data", only, "--out", tmp_path / "refused")
+        assert result.returncode == 2 and words in result.stderr, result.stderr
+        assert not any((tmp_path / "refused").glob("*"))  # nothing written

@@ -435,7 +435,7 @@ def test_bad_input_is_one_line_naming_file_and_problem(data, damaged, checkpoint
         (["eval", "--poses", tmp_path / "binary.csv", "--data", data, "--out", out],
          [tmp_path / "binary.csv", "not a text file"]),
         (["eval", "--checkpoint", checkpoint, "--data", damaged["other"], "--out", out],
-         [checkpoint, "another object library"]),
+         [checkpoint, "of the dataset has another mesh in the checkpoint"]),
     ]
     before = previous_outputs(out)
     for (args, words), result in zip(cases, kpgen_pairs([args for args, _ in cases])):

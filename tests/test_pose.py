@@ -61,7 +61,6 @@ def test_adds_never_exceeds_add():
         (R1, t1), (R2, t2) = random_pose(rng), random_pose(rng)
         e_add = add(R1, t1, R2, t2, pts)
         assert adds(R1, t1, R2, t2, pts) <= e_add + 1e-12
-        assert adds(R1, t1, R2, t2, pts, from_gt=True) <= e_add + 1e-12
 
 
 def test_symmetric_object_turned_about_its_axis():
