@@ -1,4 +1,4 @@
-"""Time the FFB6D forward pass (kpgen.model.ffb6d) and measure its peak memory.
+"""Time the FFB6D forward pass (kpgen.model.net.ffb6d) and measure its peak memory.
 
 Configurations: the full YCB network (480x640 image, 12288 points, batch 1) and the tiny preset
 (its own 64x80 image, 1024 points), each on the CPU and, when available, on CUDA. Every
@@ -92,8 +92,8 @@ def _measure(fns: dict, runs: int, device: str) -> dict:
 
 
 def worker(name: str, device: str, runs: int) -> dict:
-    from kpgen.model.config import FFB6DConfig
-    from kpgen.model.ffb6d import FFB6D
+    from kpgen.model.net.config import FFB6DConfig
+    from kpgen.model.net.ffb6d import FFB6D
     from random_inputs import random_inputs
 
     cfg = FFB6DConfig.ycb() if name == "full" else FFB6DConfig.tiny()

@@ -1,4 +1,4 @@
-"""Measure the hole-filling methods of kpgen.datasets.holefill on real depth frames.
+"""Measure the hole-filling methods of kpgen.datasets.synth.holefill on real depth frames.
 
 Frames: the LM-O Kinect frame ``shared/assets/bop_lmo_mini/test/000002/depth/000003.png`` (uint16
 mm) and the five YCB-Video frames ``shared/assets/ycbv_mini/data/0001/00000N-depth.png`` (uint16,
@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import scipy.io
 
-from kpgen.datasets.holefill import DEFAULT_METHOD, METHODS, fill_depth
+from kpgen.datasets.synth.holefill import DEFAULT_METHOD, METHODS, fill_depth
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "shared" / "assets"
 LMO_FRAME = ASSETS / "bop_lmo_mini/test/000002/depth/000003.png"

@@ -1,6 +1,6 @@
 """Measure `kpgen shards from-ycbv` on the five real YCB-Video frames of ycbv_mini.
 
-For each hole-filling method of `kpgen.datasets.holefill.METHODS`, the import runs ``--runs``
+For each hole-filling method of `kpgen.datasets.synth.holefill.METHODS`, the import runs ``--runs``
 times into a fresh folder (`from_ycbv`, the library function the command calls, on this
 process's renderer). Per method:
 
@@ -29,8 +29,8 @@ from pathlib import Path
 import cv2
 import scipy.io
 
-from kpgen.datasets.holefill import METHODS
-from kpgen.datasets.ycbv_import import from_ycbv
+from kpgen.datasets.convert.from_ycbv import from_ycbv
+from kpgen.datasets.synth.holefill import METHODS
 from kpgen.render.renderer import shared_renderer
 
 YCBV = Path(__file__).resolve().parent.parent.parent / "shared" / "assets" / "ycbv_mini"

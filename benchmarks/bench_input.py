@@ -1,4 +1,4 @@
-"""Throughput of the FFB6D input pipeline (kpgen.datasets.ffb6d_input).
+"""Throughput of the FFB6D input pipeline (kpgen.model.data.pipeline).
 
 Builds a small synthetic 640x480 dataset (analytic planes, spheres and boxes with textured
 colours, written with `write_shard`), then measures with the default `InputConfig`
@@ -32,12 +32,12 @@ import torch
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from kpgen.datasets.augment import AugmentConfig
-from kpgen.datasets.camera_knn import CameraKNN
-from kpgen.datasets.ffb6d_input import (STAGES, CNNMap, FFB6DDataset, InputConfig, ObjectTable, build_inputs, collate,
-                                        depth_from_mm)
-from kpgen.datasets.shards import FORMAT, FORMAT_VERSION, Sample, write_manifest, write_shard
-from kpgen.datasets.textures import procedural_image
+from kpgen.datasets.store.shards import FORMAT, FORMAT_VERSION, Sample, mm_to_depth, write_manifest, write_shard
+from kpgen.datasets.synth.textures import procedural_image
+from kpgen.model.data.augment import AugmentConfig
+from kpgen.model.data.camera_knn import CameraKNN
+from kpgen.model.data.dataset import FFB6DDataset, collate
+from kpgen.model.data.pipeline import CNNMap, InputConfig, ObjectTable, STAGES, build_inputs
 from kpgen.timing import StageTimer
 
 H, W = 480, 640
@@ -137,7 +137,7 @@ def loader_rate(folder, workers, runs, batch_size=4):
 def index_searches(sample: Sample, config: InputConfig) -> list:
     """(points (N,3), queries (Q,3), k) of every 3D index search `build_inputs` runs on ``sample``."""
     x = build_inputs(sample, ObjectTable(library()), config, rng=0)
-    depth = depth_from_mm(sample.depth_filled)
+    depth = mm_to_depth(sample.depth_filled)
     xyz, k = x["xyz"], config.knn
     searches = []
     for i in range(config.n_stages):

@@ -1,5 +1,5 @@
 """Time FFB6D's post-processing per frame: instance clustering, MeanShift keypoint voting and
-least-squares fitting (kpgen.model.voting, kpgen.model.fitting).
+least-squares fitting (kpgen.model.pose.voting, kpgen.model.pose.fitting).
 
 The frame is synthetic: N = 12288 points, 6 object instances (boxes of 6-12 cm at random poses
 0.6-1.2 m from the camera, about 1700 points each) plus background points; the "network
@@ -31,9 +31,9 @@ import time
 import numpy as np
 import torch
 
-from kpgen.model.fitting import pose_from_keypoints
-from kpgen.model.metrics import add
-from kpgen.model.voting import gaussian_weights, instances_from_predictions, squared_distances, vote_instances
+from kpgen.model.eval.metrics import add
+from kpgen.model.pose.fitting import pose_from_keypoints
+from kpgen.model.pose.voting import gaussian_weights, instances_from_predictions, squared_distances, vote_instances
 
 N_POINTS = 12288
 N_OBJECTS = 6

@@ -6,7 +6,7 @@ see bench_scenes.py):
 
 - ``ycbv``: the four ``ycbv_mini`` objects (ids of YCB-Video's classes.txt), against the five
   real ``ycbv_mini`` frames, imported with ``from-ycbv`` and measured by the same code
-  (`kpgen.datasets.stats`);
+  (`kpgen.datasets.analysis.stats`);
 - ``lmo``: the LM-O ape, can and duck (``bop_lmo_mini`` meshes), against LM-O test scene 2 as
   measured on its 200 frames (the figures of issue 13: 54 % of the instances below 0.9
   visible, 18 % below 0.5, median distance 0.95 m, 7.6 instances per frame); the four frames
@@ -46,9 +46,9 @@ def generated(library: Path, out: Path, settings: dict, scenes: int, keypoints: 
     into ``keypoints`` once and reused."""
     import shutil
 
-    from kpgen.datasets.generate import Job, generate
-    from kpgen.datasets.stats import dataset_stats, scene_values
-    from kpgen.datasets.synth import settings_from_dict
+    from kpgen.datasets.analysis.stats import dataset_stats, scene_values
+    from kpgen.datasets.synth.generate import Job, generate
+    from kpgen.datasets.synth.settings import settings_from_dict
 
     out.mkdir(parents=True)
     if keypoints.is_dir():
@@ -73,8 +73,8 @@ def main():
     args = parser.parse_args()
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_sim2real import YCBV, import_real, write_library
-    from kpgen.datasets.presets import preset
-    from kpgen.datasets.stats import dataset_stats, scene_values
+    from kpgen.datasets.analysis.stats import dataset_stats, scene_values
+    from kpgen.datasets.synth.presets import preset
 
     if not (YCBV / "classes.txt").is_file() or not LMO_MODELS.is_dir():
         sys.exit("bench_presets: the shared assets (ycbv_mini, bop_lmo_mini) are missing")

@@ -6,7 +6,7 @@ distractors.
 
 1. Per stage, in this process: sampling, rendering, sensor model, hole filling (median
    per scene over ``--scenes`` scenes) and writing (shard bytes over the same samples).
-2. The whole job with 1 and 2 workers (``kpgen.datasets.generate``), scenes per second
+2. The whole job with 1 and 2 workers (``kpgen.datasets.synth.generate``), scenes per second
    measured after the workers are up, and the speed-up of 2 workers over 1.
 3. The same-process baseline: bare pyrender renders of comparable scenes (the five meshes
    over a plane, YCB-Video's camera, one light, new random poses and one colour + depth
@@ -58,10 +58,11 @@ def write_library(folder: Path) -> Path:
 
 
 def per_stage(library: Path, cache: Path, count: int, config: dict) -> dict:
-    from kpgen.datasets.generate import sample_seed
     from kpgen.datasets.library import library_records, read_library
-    from kpgen.datasets.shards import ShardWriter
-    from kpgen.datasets.synth import make_assets, render_sample, settings_from_dict
+    from kpgen.datasets.store.shards import ShardWriter
+    from kpgen.datasets.synth.generate import sample_seed
+    from kpgen.datasets.synth.scene import make_assets, render_sample
+    from kpgen.datasets.synth.settings import settings_from_dict
     from kpgen.render.renderer import shared_renderer
     from kpgen.timing import StageTimer
 
@@ -94,8 +95,8 @@ def per_stage(library: Path, cache: Path, count: int, config: dict) -> dict:
 
 def whole_job(library: Path, cache: Path, workers: int, count: int, config: dict) -> float:
     """Scenes per second of the job, timed from the first finished scene on (start-up excluded)."""
-    from kpgen.datasets.generate import Job, generate
-    from kpgen.datasets.synth import settings_from_dict
+    from kpgen.datasets.synth.generate import Job, generate
+    from kpgen.datasets.synth.settings import settings_from_dict
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ds"
@@ -124,7 +125,7 @@ class BareRenders:
         import pyrender
         import trimesh
 
-        from kpgen.datasets.synth import INTRINSICS
+        from kpgen.datasets.synth.settings import INTRINSICS
         from kpgen.geometry import CV_TO_GL, look_at, to_homogeneous
 
         fx, fy, cx, cy, width, height = INTRINSICS["ycb"]
@@ -171,7 +172,7 @@ class BareRenders:
 def hole_filling(depth_mm: list) -> dict:
     import numpy as np
 
-    from kpgen.datasets.holefill import fill_depth
+    from kpgen.datasets.synth.holefill import fill_depth
 
     frames = [d.astype(np.float32) / 1000.0 for d in depth_mm]
     figures = {}

@@ -69,9 +69,9 @@ def textureless_meshes(folder: Path) -> dict:
 
 def measure_one(path: Path, runs: int) -> dict:
     """Run the job ``runs`` times in this process; median stage times, memory, repeatability."""
-    from kpgen.appearance import normal_model
+    from kpgen.keypoints.appearance import normal_model
+    from kpgen.keypoints.job import JobSettings, camera_setup, run_job, selection_poses
     from kpgen.render.renderer import shared_renderer
-    from kpgen.keypoint_job import JobSettings, camera_setup, run_job, selection_poses
     from kpgen.timing import peak_rss_mb
 
     settings = JobSettings()

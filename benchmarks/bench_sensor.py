@@ -2,7 +2,7 @@
 
 Imports the real frames of ``shared/assets`` (LM-O frame 3, Kinect, via ``from_bop``; the five
 ycbv_mini frames, Asus Xtion, via ``from_ycbv``) into a temporary folder, renders each frame's
-exact depth at its ground-truth poses, and measures (`kpgen.datasets.sensor_stats`) on the
+exact depth at its ground-truth poses, and measures (`kpgen.datasets.analysis.sensor_fit`) on the
 modelled objects' pixels: noise (robust std of real - rendered) by distance, the missing share
 by distance to a rendered depth edge, and interior hole sizes. The same statistics of simulated
 depth (the sensor applied to the exact depth of the same frames, seeded) come beside them:
@@ -25,10 +25,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.sensor import SensorModel
-from kpgen.datasets.sensor_stats import MAX_EDGE_PX, comparison_table, dataset_stats, edge_profile, fit_dataset, noise_table, summary
-from kpgen.datasets.ycbv_import import from_ycbv
+from kpgen.datasets.analysis.sensor_fit import (MAX_EDGE_PX, comparison_table, edge_profile, fit_dataset, noise_table,
+                                                sensor_stats, sensor_summary)
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.convert.from_ycbv import from_ycbv
+from kpgen.datasets.synth.sensor import SensorModel
 from kpgen.render.renderer import shared_renderer
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "shared" / "assets"
@@ -98,8 +99,8 @@ def main(argv=None):
     results, record = {}, {"seed": args.seed}
     with tempfile.TemporaryDirectory() as tmp:
         for name, folder in import_real(Path(tmp), renderer).items():
-            real, old = dataset_stats(folder, renderer, previous, args.seed)
-            _, new = dataset_stats(folder, renderer, SensorModel.structured_light(), args.seed)
+            real, old = sensor_stats(folder, renderer, previous, args.seed)
+            _, new = sensor_stats(folder, renderer, SensorModel.structured_light(), args.seed)
             fitted, _, fit_sim = fit_dataset(folder, renderer, seed=args.seed)
             results[name] = {"real": real, "previous default": old, "default": new, "fitted": fit_sim}
             print(f"== {name}")
@@ -107,7 +108,7 @@ def main(argv=None):
             fit = {k: getattr(fitted, k) for k in ("sigma_base_m", "sigma_quadratic", "edge_width_px", "edge_dropout",
                                                    "hole_fraction", "hole_size_px")}
             print("fitted:", json.dumps(fit))
-            record[name] = {"fitted": fit, **{k: summary(v) for k, v in results[name].items()}}
+            record[name] = {"fitted": fit, **{k: sensor_summary(v) for k, v in results[name].items()}}
     plot(results, args.plot)
     print(f"plot: {args.plot}", file=sys.stderr)
     print(json.dumps(record))

@@ -46,7 +46,7 @@ BATCH = 8
 
 def generator_settings(names: list) -> dict:
     """{name: settings table} of the settings to compare (module docstring)."""
-    from kpgen.datasets.presets import preset
+    from kpgen.datasets.synth.presets import preset
 
     known = {"defaults": {}, "ycbv": preset("ycbv"),
              "ycbv-physics": {**preset("ycbv"), "placement": "physics", "arrangement": "scatter", "occlusion": 0.3}}
@@ -71,8 +71,8 @@ def make_scenes(root: Path, library: Path, settings: dict, counts: dict, keypoin
     the keypoint files are computed into ``keypoints`` once and copied into every dataset."""
     import shutil
 
-    from kpgen.datasets.generate import Job, generate
-    from kpgen.datasets.synth import settings_from_dict
+    from kpgen.datasets.synth.generate import Job, generate
+    from kpgen.datasets.synth.settings import settings_from_dict
 
     folders = {}
     for split, seed in (("train", 1), ("val", 2), ("test", 3)):
@@ -91,7 +91,7 @@ def make_scenes(root: Path, library: Path, settings: dict, counts: dict, keypoin
 def import_real(root: Path, keypoints: Path) -> Path:
     """The five ycbv_mini frames as shards, with the keypoint files of the synthetic library
     (``keypoints``, the generate cache: NAME_8_kps.txt and NAME_corners.txt side by side)."""
-    from kpgen.datasets.ycbv_import import from_ycbv
+    from kpgen.datasets.convert.from_ycbv import from_ycbv
     from kpgen.render.renderer import shared_renderer
 
     out = root / "real"
@@ -102,7 +102,7 @@ def import_real(root: Path, keypoints: Path) -> Path:
 def train_budget(folders: dict, run: Path, steps: int, workers: int) -> float:
     """Train the tiny network for ``steps`` steps; wall seconds."""
     from kpgen.model.settings import TrainConfig
-    from kpgen.model.train import train
+    from kpgen.model.train.trainer import train
 
     config = TrainConfig(preset="tiny", max_steps=steps, batch_size=BATCH, workers=workers, resolution=RESOLUTION,
                          n_points=2048,
@@ -121,7 +121,7 @@ def figures(summary: dict) -> dict:
 def statistics_gap(synthetic: Path, real: Path) -> dict:
     """Share below 0.9 visible, median distance, instances per frame of ``synthetic``, and its
     Wasserstein-1 distances to ``real`` in visible fraction and distance."""
-    from kpgen.datasets.stats import compare, dataset_stats, scene_values
+    from kpgen.datasets.analysis.stats import compare, dataset_stats, scene_values
 
     found, target = scene_values(synthetic), scene_values(real)
     summary, distances = dataset_stats(found)["summary"], compare(found, target)["distances"]
@@ -145,7 +145,7 @@ def main():
         sys.exit(f"bench_sim2real: shared assets missing: {YCBV}")
     sys.path.insert(0, str(Path(__file__).parent))
     from bench_train_tiny import constant_auc, oracle_auc
-    from kpgen.model.evaluate import evaluate_checkpoint
+    from kpgen.model.eval.evaluate import evaluate_checkpoint
 
     root = args.keep or Path(tempfile.mkdtemp())
     root.mkdir(parents=True, exist_ok=True)

@@ -44,8 +44,8 @@ SCENES = {"intrinsics": CAMERA, "objects_per_scene": [1, 2], "camera_distance": 
 
 
 def make_data(root: Path, train_scenes: int, test_scenes: int, workers: int, camera=CAMERA, val_scenes=16):
-    from kpgen.datasets.generate import Job, generate
-    from kpgen.datasets.synth import settings_from_dict
+    from kpgen.datasets.synth.generate import Job, generate
+    from kpgen.datasets.synth.settings import settings_from_dict
 
     library = root / "library"
     library.mkdir()
@@ -66,16 +66,15 @@ def make_data(root: Path, train_scenes: int, test_scenes: int, workers: int, cam
 
 
 def oracle_auc(test: Path) -> dict:
-    from kpgen.datasets.ffb6d_input import FFB6DDataset
-    from kpgen.datasets.shards import Dataset
-    from kpgen.model import metrics
-    from kpgen.model.config import FFB6DConfig
-    from kpgen.model.estimate import estimate_poses, keypoint_table, oracle_outputs
-    from kpgen.model.evaluate import estimate_dict, frame_ids, library, score_frame
-    from kpgen.model.inputs import pipeline_config
+    from kpgen.datasets.store.shards import Dataset
+    from kpgen.model.data.dataset import FFB6DDataset
+    from kpgen.model.eval import metrics
+    from kpgen.model.eval.evaluate import estimate_dict, frame_ids, score_frame
+    from kpgen.model.net.config import FFB6DConfig, pipeline_config
+    from kpgen.model.pose.estimator import estimate_poses, keypoint_table, oracle_outputs
 
     dataset = Dataset(test)
-    models = {r.id: r for r in library(dataset)}
+    models = {r.id: r for r in dataset.records()}
     table = keypoint_table(models.values())
     inputs = FFB6DDataset([test], pipeline_config(FFB6DConfig.tiny(n_points=2048)), augment=None)
     records = []
@@ -90,9 +89,9 @@ def oracle_auc(test: Path) -> dict:
 
 def constant_auc(train: Path, test: Path, out: Path) -> dict:
     """Each object's mean training pose (chordal mean rotation, mean translation) for every frame."""
-    from kpgen.datasets.shards import Dataset
-    from kpgen.model import metrics
-    from kpgen.model.evaluate import evaluate_csv, frame_ids
+    from kpgen.datasets.store.shards import Dataset
+    from kpgen.model.eval import bop_csv
+    from kpgen.model.eval.evaluate import evaluate_csv, frame_ids
 
     poses = {}
     data = Dataset(train)
@@ -105,13 +104,13 @@ def constant_auc(train: Path, test: Path, out: Path) -> dict:
     test_set = Dataset(test)
     rows = [{"scene_id": s, "im_id": i, "obj_id": o, "score": 1.0, "R": mean[o][0], "t": mean[o][1], "time": 0.0}
             for index, (s, i) in enumerate(frame_ids(test_set)) for o in set(test_set[index].obj_id.tolist())]
-    metrics.write_bop_csv(out / "constant.csv", rows)
+    bop_csv.write_bop_csv(out / "constant.csv", rows)
     return evaluate_csv(out / "constant.csv", test, out / "constant")["all"]
 
 
 def step_times(args, root: Path):
     """Seconds per training step at 640x480 and downscaled, per preset (module docstring)."""
-    from kpgen.model.train import TrainConfig, train
+    from kpgen.model.train.trainer import TrainConfig, train
 
     steps = args.warmup_steps + args.timed_steps + 1
     batch = TrainConfig.batch_size
@@ -168,8 +167,8 @@ def main():
         root = args.keep or Path(tempfile.mkdtemp())
         root.mkdir(parents=True, exist_ok=True)
         return step_times(args, root)
-    from kpgen.model.evaluate import evaluate_checkpoint
-    from kpgen.model.train import TrainConfig, train
+    from kpgen.model.eval.evaluate import evaluate_checkpoint
+    from kpgen.model.train.trainer import TrainConfig, train
 
     root = args.keep or Path(tempfile.mkdtemp())
     root.mkdir(parents=True, exist_ok=True)

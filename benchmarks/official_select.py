@@ -39,7 +39,7 @@ import trimesh
 from scipy import stats  # noqa: F401  (imported by the official tool; part of its start-up)
 from tqdm import tqdm  # noqa: F401  (likewise)
 
-from kpgen.fps import farthest_point_sampling
+from kpgen.keypoints.fps import farthest_point_sampling
 
 WIDTH, HEIGHT = 640, 480
 K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])

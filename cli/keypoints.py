@@ -29,7 +29,7 @@ def keypoints():
 def check_command(dataset, obj_id, kpfiles, radius_px, detector, depth_tolerance_mm, seed, out_dir):
     """Share of visible keypoints (KPFILE: N lines x y z, metres) that a detector finds in the
     object's real frames, beside plain FPS and chance; writes NAME_check.json and NAME_check.png."""
-    from kpgen.datasets.keypoint_check import check_files, check_keypoints, read_keypoint_file, table
+    from kpgen.datasets.analysis.keypoint_check import check_files, check_keypoints, read_keypoint_file, table
     from kpgen.io import prepare_output_dir, write_all_or_nothing
 
     sets = {str(path): read_keypoint_file(path) for path in kpfiles}

@@ -142,7 +142,7 @@ def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, s
 
     from kpgen.degrade import Degradation
     from kpgen.io import prepare_output_dir
-    from kpgen.keypoint_job import JobSettings, run_batch
+    from kpgen.keypoints.job import JobSettings, run_batch
     from kpgen.mesh import find_meshes
     from kpgen.render.renderer import shared_renderer
 
@@ -166,67 +166,28 @@ def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, s
         raise InputError(f"--distance-m {distance_m[0]:g} {distance_m[1]:g}: NEAR must not exceed FAR")
     if score_on_real and poses_from is None:
         raise InputError("--score-on-real needs --poses-from DATASET --object ID (the real frames)")
-    centres, real_frames = (), ()
+    centres, real = (), ()
     if poses_from is not None:
-        centres, dataset_focal = _camera_centres(poses_from, object_id)
+        from kpgen.datasets.analysis.stats import camera_centres
+
+        centres, dataset_focal = camera_centres(poses_from, object_id)
         focal_px = focal_px or dataset_focal
     if score_on_real:
-        real_frames = _real_frames(poses_from, object_id, detector.lower(), radius_px)
+        from kpgen.datasets.analysis.keypoint_check import real_frames
+
+        real = real_frames(poses_from, object_id, detector.lower(), radius_px)
     prepare_output_dir(out_dir)
     settings = JobSettings(n=n, views=views, holdout_views=holdout_views, detector=detector.lower(),
                            image_size=image_size, radius_px=radius_px, units=units, seed=seed,
                            appearance=appearance, elevation_deg=elevation_deg, distance_m=distance_m,
                            camera_centres=centres, focal_px=focal_px,
                            degradation=Degradation(blur_px, tuple(exposure), noise_std, jpeg_quality),
-                           real_frames=real_frames, real_weight=real_weight)
+                           real_frames=real, real_weight=real_weight)
     jobs = [(path, name) for path in paths]
     outcomes = _with_progress(run_batch(jobs, settings, out_dir, vis, workers, partial(shared_renderer, gl)), len(jobs))
     failed = _print_outcomes(outcomes)
     if failed:
         sys.exit(ERROR_EXIT)
-
-
-def _camera_centres(folder, object_id: int):
-    """(camera centres ((x, y, z), ...) in the object frame, metres; mean focal length, pixels) of
-    every instance of ``object_id`` in the kpgen dataset ``folder``."""
-    import numpy as np
-
-    from kpgen.datasets.shards import Dataset
-
-    dataset = Dataset(folder)
-    centres, focals = [], []
-    for shard in dataset.shards:
-        ids, poses, K = shard.column("obj_id"), shard.column("pose").astype(float), shard.column("K")
-        sample, slot = np.nonzero(ids == object_id)
-        R, t = poses[sample, slot, :, :3], poses[sample, slot, :, 3]
-        centres += (-np.einsum("nji,nj->ni", R, t)).tolist()
-        focals += (0.5 * (K[sample, 0, 0] + K[sample, 1, 1])).tolist()
-    if not centres:
-        raise InputError(f"no instance of object {object_id} in the dataset", folder)
-    return tuple(map(tuple, centres)), float(np.mean(focals))
-
-
-def _real_frames(folder, object_id: int, detector_name: str, radius_px: float) -> tuple:
-    """A `kpgen.select.RealFrame` per instance of ``object_id`` in the real samples of the kpgen
-    dataset ``folder``, its detections found as `kpgen keypoints check` finds them."""
-    import numpy as np
-
-    from kpgen.datasets.keypoint_check import detection_region, real_samples_with
-    from kpgen.datasets.shards import Dataset, mm_to_depth
-    from kpgen.detect import detect, make_detector
-    from kpgen.geometry import to_homogeneous
-    from kpgen.select import RealFrame
-
-    dataset, detector, frames = Dataset(folder), make_detector(detector_name), []
-    for index in real_samples_with(dataset, object_id):
-        sample = dataset[index]
-        depth = mm_to_depth(sample.depth)
-        for k in np.nonzero(sample.obj_id == object_id)[0]:
-            mask = sample.instance == k + 1
-            pose = to_homogeneous(sample.pose[k][:, :3].astype(np.float64), sample.pose[k][:, 3].astype(np.float64))
-            found = detect(detector, sample.rgb, detection_region(mask, radius_px)).uv
-            frames.append(RealFrame(sample.K.astype(np.float64), pose, found, mask, depth))
-    return tuple(frames)
 
 
 def _check_unique_names(paths, name):
@@ -273,7 +234,7 @@ def _print_outcomes(outcomes) -> int:
 @main.command("info")
 @click.option("--mesh", required=True, type=click.Path(path_type=Path), help="Mesh file.")
 @click.option("--units", default="auto", show_default=True, type=click.Choice(["auto", "m", "mm"]))
-def info_command(mesh, units):
+def mesh_info_command(mesh, units):
     """Print a mesh's units, size, diameter, appearance and BOP models_info entry as JSON."""
     from kpgen.mesh import load_model
 

@@ -17,8 +17,8 @@ from kpgen.model.settings import PRESET_NAMES, EstimatorOptions, TrainConfig
 @click.option("--keypoints", type=click.IntRange(min=1), help="Keypoints per object.")
 def model_info_command(preset, classes, keypoints):
     """Parameter count per component (ResNet, PSP, RandLA encoder/decoder, fusion, heads)."""
-    from kpgen.model.config import PRESETS
-    from kpgen.model.ffb6d import describe
+    from kpgen.model.net.config import PRESETS
+    from kpgen.model.net.ffb6d import describe
 
     overrides = {k: v for k, v in (("n_classes", classes), ("n_keypoints", keypoints)) if v}
     click.echo(describe(PRESETS[preset](**overrides)))
@@ -26,7 +26,7 @@ def model_info_command(preset, classes, keypoints):
 
 def _print_config(ctx, _param, value):
     if value and not ctx.resilient_parsing:
-        from kpgen.model.train import config_text
+        from kpgen.model.train.trainer import config_text
 
         click.echo(config_text(), nl=False)
         ctx.exit()
@@ -56,7 +56,7 @@ def train_command(data, val, out_dir, config, resume, backbone_weights, skip_bad
     from dataclasses import replace
 
     from kpgen.io import prepare_output_dir
-    from kpgen.model.train import read_train_config, skipped_note, train
+    from kpgen.model.train.trainer import read_train_config, skipped_note, train
 
     settings = read_train_config(config)
     if skip_bad:
@@ -89,8 +89,8 @@ def estimator_options(command):
     return command
 
 
-EVAL_PROTOCOLS = ("ycbv", "linemod", "lmo")  # kpgen.model.protocols.PROTOCOLS, without importing it (start-up)
-EVAL_REFERENCES = ("ffb6d",)  # kpgen.model.protocols.REFERENCES
+EVAL_PROTOCOLS = ("ycbv", "linemod", "lmo")  # kpgen.model.eval.protocols.PROTOCOLS, without importing it (start-up)
+EVAL_REFERENCES = ("ffb6d",)  # kpgen.model.eval.protocols.REFERENCES
 
 
 @click.command("eval")
@@ -114,8 +114,8 @@ def eval_command(checkpoint, poses, data, out_dir, protocol, keyframes, referenc
 
     from kpgen.errors import InputError
     from kpgen.io import prepare_output_dir
-    from kpgen.model.evaluate import evaluate_checkpoint, evaluate_csv, table_text
-    from kpgen.model.protocols import protocol_text
+    from kpgen.model.eval.evaluate import evaluate_checkpoint, evaluate_csv, table_text
+    from kpgen.model.eval.protocols import protocol_text
 
     if (checkpoint is None) == (poses is None):
         raise InputError("give exactly one of --checkpoint and --poses")
@@ -149,7 +149,7 @@ def eval_command(checkpoint, poses, data, out_dir, protocol, keyframes, referenc
 def predict_command(checkpoint, rgb_path, depth_path, K, depth_scale, out_dir, min_score, max_instances, icp):
     """Poses of one RGB-D frame as JSON, and an overlay PNG of outlines and keypoints."""
     from kpgen.io import prepare_output_dir
-    from kpgen.model.predict import parse_K, predict
+    from kpgen.model.pose.predict import parse_K, predict
 
     camera = parse_K(K)
     prepare_output_dir(out_dir)

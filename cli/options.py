@@ -1,6 +1,6 @@
 """Click options that more than one command takes.
 
-`kpgen.datasets.holefill.METHODS` and its DEFAULT_METHOD are written out here so that the
+`kpgen.datasets.synth.holefill.METHODS` and its DEFAULT_METHOD are written out here so that the
 command starts without OpenCV; tests/test_cli_defaults.py holds them equal.
 """
 
@@ -20,4 +20,4 @@ def keypoints_dir_option(files: str):
     """--keypoints DIR of an importer; ``files``: which files it holds, for the help."""
     return click.option("--keypoints", "keypoints_dir", default=None, type=click.Path(path_type=Path),
                         help=f"Folder of keypoint files to use as they are ({files}); default: kpgen select files "
-                             f"next to the mesh, else SIFT-FPS (plain FPS on meshes without texture).")
+                             f"next to the mesh, else SIFT-FPS (on the shading for meshes without texture).")

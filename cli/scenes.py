@@ -1,39 +1,12 @@
 """`kpgen scenes generate`, `kpgen scenes fit-config` and `kpgen fill-depth`."""
 
 import sys
-import tomllib
 from pathlib import Path
 
 import click
 
 from kpgen.cli.options import HOLEFILL_DEFAULT, HOLEFILL_METHODS
 from kpgen.errors import InputError
-
-
-def _read_config(path) -> dict:
-    """The scene settings of a TOML file: its ``[scenes]`` table, or its top level when it has
-    none; `InputError` naming the file when it cannot be read or holds anything else."""
-    if path is None:
-        return {}
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputError("no such scene config file", path) from None
-    except IsADirectoryError:
-        raise InputError("scene config is a folder, not a TOML file", path) from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
-        reason = error.strerror if isinstance(error, OSError) and error.strerror else error
-        raise InputError(f"cannot read scene config ({reason})", path) from None
-    if "scenes" not in doc:
-        return doc
-    others = sorted(set(doc) - {"scenes"})
-    if not isinstance(doc["scenes"], dict):
-        raise InputError(f"scenes must be a table ([scenes] followed by key = value lines), got "
-                         f"{type(doc['scenes']).__name__} {doc['scenes']!r}", path)
-    if others:
-        raise InputError(f"unknown key{'s' if len(others) > 1 else ''} {', '.join(others)} outside [scenes] "
-                         f"(the settings go in [scenes], or all at the top level)", path)
-    return doc["scenes"]
 
 
 @click.group("scenes")
@@ -61,13 +34,13 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
     """Render random scenes with exact ground truth into HDF5 shards (resumable)."""
     from tqdm import tqdm
 
-    from kpgen.datasets.generate import Job, generate
-    from kpgen.datasets.presets import preset as preset_settings
-    from kpgen.datasets.synth import settings_from_dict
+    from kpgen.datasets.synth.generate import Job, generate
+    from kpgen.datasets.synth.presets import preset as preset_settings
+    from kpgen.datasets.synth.settings import read_config, settings_from_dict
     from kpgen.io import prepare_output_dir
 
     base = preset_settings(preset) if preset else {}
-    settings = settings_from_dict({**base, **_read_config(config)}, config or (f"preset {preset}" if preset else "defaults"))
+    settings = settings_from_dict({**base, **read_config(config)}, config or (f"preset {preset}" if preset else "defaults"))
     prepare_output_dir(out)
     job = Job(library=library, out=out, num_scenes=num_scenes, settings=settings, seed=seed,
               shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, workers=workers, gl=gl)
@@ -95,7 +68,7 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
 def fit_config_command(data, out, objects, calibrate_scenes, calibrate_trials, seed, workers):
     """Write scene settings (TOML for `scenes generate --config`) that imitate a dataset's camera,
     distances, instances per frame, elevation and occlusion; prints target against fitted."""
-    from kpgen.datasets.fit_config import fit_config, table_text, write_config
+    from kpgen.datasets.analysis.fit_config import fit_config, fit_table_text, write_config
     from kpgen.datasets.library import read_library
 
     if not out.parent.is_dir():
@@ -105,7 +78,7 @@ def fit_config_command(data, out, objects, calibrate_scenes, calibrate_trials, s
     fit = fit_config(data, objects, calibrate_scenes, calibrate_trials, seed, workers,
                      notify=lambda line: click.echo(f"kpgen: {line}", err=True))
     write_config(fit, out, data)
-    click.echo(table_text(fit))
+    click.echo(fit_table_text(fit))
     click.echo(f"kpgen: wrote {out}", err=True)
 
 
@@ -122,21 +95,11 @@ def fit_config_command(data, out, objects, calibrate_scenes, calibrate_trials, s
 @click.option("--extrapolate", is_flag=True, help="Extend the top rows upwards, as IP-Basic can.")
 def fill_depth_command(depth_in, depth_out, depth_scale, method, blur, max_depth, extrapolate):
     """Fill the holes of a uint16 depth PNG with IP-Basic; writes a uint16 PNG of the same scale."""
-    import numpy as np
-
+    from kpgen.datasets.synth.holefill import fill_depth_png
     from kpgen.io import read_image, write_image
-    from kpgen.datasets.holefill import fill_depth
 
     raw = read_image(depth_in, what="depth image")
-    if raw.ndim != 2 or raw.dtype != np.uint16:
-        channels = 1 if raw.ndim == 2 else raw.shape[2]
-        raise InputError(f"not a depth image: expected one channel of uint16 (a 16-bit grey PNG), got "
-                         f"{channels} channel{'s' if channels > 1 else ''} of {raw.dtype} ({raw.shape[1]}x"
-                         f"{raw.shape[0]})", depth_in)
-    depth_m = raw.astype(np.float32) * depth_scale / 1000.0
-    far = int(np.count_nonzero(depth_m > max_depth))
-    filled = fill_depth(depth_m, method=method, max_depth=max_depth, extrapolate=extrapolate, blur=blur)
-    out = np.clip(np.rint(filled * 1000.0 / depth_scale), 0, 65535).astype(np.uint16)
+    out, far = fill_depth_png(raw, depth_scale, method, blur, max_depth, extrapolate, depth_in)
     write_image(depth_out, out)
     holes_before, holes_after = int((raw == 0).sum()), int((out == 0).sum())
     click.echo(f"{depth_out}: {holes_before - holes_after} of {holes_before} holes filled ({method}, {blur})"

@@ -19,10 +19,10 @@ def sensor():
 @click.option("--gl", default="egl", show_default=True, type=click.Choice(["egl", "osmesa"]))
 def fit_command(data_dir, out_path, seed, gl):
     """Fit noise, edge dropout and holes of a structured-light sensor to real depth vs GT-rendered depth."""
+    from kpgen.datasets.analysis.sensor_fit import comparison_table, fit_dataset
+    from kpgen.datasets.synth.sensor import sensor_toml
     from kpgen.io import write_atomic
     from kpgen.render.renderer import shared_renderer
-    from kpgen.datasets.sensor import sensor_toml
-    from kpgen.datasets.sensor_stats import comparison_table, fit_dataset
 
     model, real, simulated = fit_dataset(data_dir, shared_renderer(gl), seed=seed)
     write_atomic(out_path, sensor_toml(model).encode(), "sensor file")

@@ -27,9 +27,9 @@ def shards():
 
 @shards.command("info")
 @click.argument("dataset", type=click.Path(path_type=Path))
-def info_command(dataset):
+def shards_info_command(dataset):
     """Samples, objects, instances per object, visibility histogram and bytes, as JSON."""
-    from kpgen.datasets.inspect import info
+    from kpgen.datasets.store.inspect import info
 
     click.echo(json.dumps(info(dataset), indent=2))
 
@@ -40,7 +40,7 @@ def info_command(dataset):
               help="Samples whose ground truth is re-rendered and compared.")
 def verify_command(dataset, spot_checks):
     """Check the manifest, every shard's checksum and format, and spot-check the ground truth."""
-    from kpgen.datasets.inspect import verify
+    from kpgen.datasets.store.inspect import verify
 
     problems = verify(dataset, spot_checks, _renderer() if spot_checks else None)
     for problem in problems:
@@ -56,8 +56,8 @@ def verify_command(dataset, spot_checks):
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="PNG to write.")
 def show_command(dataset, index, out):
     """Picture of one sample: RGB with keypoints and 3D boxes, depth, filled depth, masks."""
+    from kpgen.datasets.store.inspect import show
     from kpgen.io import write_image
-    from kpgen.datasets.inspect import show
 
     panel = show(dataset, index)
     write_image(out, panel[..., ::-1])
@@ -70,7 +70,7 @@ def show_command(dataset, index, out):
 @click.option("--split", default="test", show_default=True)
 def export_bop_command(dataset, bop_dir, split):
     """Write the dataset as BOP scene folders plus models/ (mm)."""
-    from kpgen.datasets.bop_export import export_bop
+    from kpgen.datasets.convert.to_bop import export_bop
 
     summary = export_bop(dataset, bop_dir, _renderer(), split=split)
     click.echo(json.dumps(summary, indent=2, default=str))
@@ -86,7 +86,7 @@ def export_bop_command(dataset, bop_dir, split):
 @keypoints_dir_option("obj_XXXXXX_8_kps.txt and obj_XXXXXX_corners.txt, as `kpgen select --mesh-dir` writes them")
 def from_bop_command(bop_dir, split, scenes, out, shard_size, holefill, keypoints_dir):
     """Convert real BOP data (LM, LM-O, YCB-V, T-LESS layouts) into shards, with filled depth."""
-    from kpgen.datasets.bop_import import from_bop
+    from kpgen.datasets.convert.from_bop import from_bop
 
     try:
         scene_ids = [int(s) for s in (scenes or "").split(",") if s.strip()] or None
@@ -109,7 +109,7 @@ def from_bop_command(bop_dir, split, scenes, out, shard_size, holefill, keypoint
 @keypoints_dir_option("NAME_8_kps.txt and NAME_corners.txt, e.g. FFB6D's ycb_kps/")
 def from_ycbv_command(root, out, split, videos, shard_size, holefill, keypoints_dir):
     """Convert YCB-Video in its own layout (data/NNNN/XXXXXX-*, image_sets, models) into shards."""
-    from kpgen.datasets.ycbv_import import from_ycbv
+    from kpgen.datasets.convert.from_ycbv import from_ycbv
 
     try:
         video_ids = [int(v) for v in videos.split(",") if v.strip()] or None
@@ -133,7 +133,7 @@ def from_ycbv_command(root, out, split, videos, shard_size, holefill, keypoints_
 @keypoints_dir_option("NAME_8_kps.txt and NAME_corners.txt, e.g. FFB6D's kps_orb9_fps/")
 def from_linemod_command(root, out, objects, split, shard_size, holefill, keypoints_dir):
     """Convert LineMOD in its preprocessed layout (Linemod_preprocessed: data/NN/, models/) into shards."""
-    from kpgen.datasets.linemod_import import from_linemod
+    from kpgen.datasets.convert.from_linemod import from_linemod
 
     names = [name.strip() for name in objects.split(",") if name.strip()] or None
     _writable_if_there(out)
@@ -151,8 +151,8 @@ def from_linemod_command(root, out, objects, split, shard_size, holefill, keypoi
 def stats_command(dataset, others, out):
     """Scene statistics (visibility, instances, distance, elevation, in-plane angle, box size,
     depth holes, objects) as JSON, compared with other datasets."""
+    from kpgen.datasets.analysis.stats import stats_report
     from kpgen.io import encode_image, staged_outputs
-    from kpgen.datasets.stats import stats_report
 
     if out is not None:
         _writable_if_there(out)

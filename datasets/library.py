@@ -33,10 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from kpgen.constants import MAX_OBJECT_ID
-from kpgen.datasets.bop import BOP_MODEL, is_symmetric, load_models_info
+from kpgen.datasets.formats.bop import BOP_MODEL, is_symmetric, load_models_info
 from kpgen.errors import InputError
-from kpgen.keypoint_io import read_points
-from kpgen.keypoint_job import JobSettings, run_job, write_result
+from kpgen.keypoints.files import read_points
+from kpgen.keypoints.job import JobSettings, run_job, write_result
 from kpgen.mesh import find_meshes, load_model
 from kpgen.objects import ObjectRecord
 

@@ -174,3 +174,11 @@ def _unit_normals(K, cols, rows, z, gu, gv, complete):
     nz = np.where(complete, nz, np.float32(-1.0))
     scale = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), np.float32(1e-20))
     return nx * scale, ny * scale, nz * scale
+
+
+def mask_extent(mask: np.ndarray):
+    """(x_min, y_min, x_max, y_max) inclusive of the set pixels of an (H,W) bool mask; None when empty."""
+    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+    if len(rows) == 0:
+        return None
+    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])

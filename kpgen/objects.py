@@ -1,6 +1,6 @@
 """`ObjectRecord`: one object of a library, as the manifest, importers, trainer and evaluator see it.
 
-A record is what a dataset says of an object (DESIGN.md, "Shards": id, name, mesh hash,
+A record is what a dataset says of an object (docs/design.md, "Shards": id, name, mesh hash,
 diameter, keypoints, centre, corners) plus the path it was made from. Its JSON form is the
 manifest's object entry; a checkpoint stores the records with their model points, so that
 evaluation and prediction need no mesh file. Two libraries are the same when their records

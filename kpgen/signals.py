@@ -6,6 +6,7 @@ an exception raised inside a finaliser; pool workers ignore both and leave the d
 the parent; `signals_held` defers them while a step must run whole.
 """
 
+import functools
 import signal
 import sys
 import threading
@@ -78,3 +79,19 @@ def signals_held(deliver: bool = True):
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
         if caught and deliver:
             signal.raise_signal(caught[0])
+
+
+def stop_signals_first(function):
+    """A stop signal (SIGINT, SIGTERM) that arrived during ``function`` is what it raises, also
+    where the signal surfaced as another error: an extension module being imported turns it
+    into an ImportError, a ctypes call (PyOpenGL's) into an ArgumentError."""
+
+    @functools.wraps(function)
+    def stopped_first(*args, **kwargs):
+        try:
+            return function(*args, **kwargs)
+        except BaseException:
+            raise_pending_stop()
+            raise
+
+    return stopped_first

@@ -1,1 +1,1 @@
-"""The FFB6D network, losses, voting, fitting, metrics and trainer."""
+"""The bundled FFB6D: its stage table, input pipeline, network, trainer, pose estimation and evaluation."""

@@ -70,7 +70,7 @@ def setting_help(settings_class, name: str) -> str:
 
 @dataclass(frozen=True)
 class EstimatorOptions:
-    """What `kpgen.model.estimate.PoseEstimator` keeps and refines; the options of ``kpgen
+    """What `kpgen.model.pose.estimator.PoseEstimator` keeps and refines; the options of ``kpgen
     eval`` and ``kpgen predict``.
 
     min_score: instances holding a smaller share of the frame's points are dropped.

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kpgen.geometry import project
+from kpgen.geometry import mask_extent, project
 
 
 @dataclass
@@ -39,14 +39,6 @@ class Silhouette:
         """(x_min, y_min, x_max, y_max) inclusive, image pixels; None when empty."""
         extent = mask_extent(self.mask)
         return None if extent is None else tuple(v + o for v, o in zip(extent, (self.left, self.top) * 2))
-
-
-def mask_extent(mask: np.ndarray):
-    """(x_min, y_min, x_max, y_max) inclusive of the set pixels of an (H,W) bool mask; None when empty."""
-    rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
-    if len(rows) == 0:
-        return None
-    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
 
 
 def _window(model, pose, K, width: int, height: int):
@@ -101,3 +93,13 @@ def silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, hei
     window[1, 2] -= lo[1]
     ids, _ = renderer.render_masks([(model, pose)], window, int(hi[0] - lo[0]), int(hi[1] - lo[1]))
     return Silhouette(ids > 0, int(lo[0]), int(lo[1]))
+
+
+def rendered_silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, height: int):
+    """(in-image mask (H,W) bool, px_count_all, bbox_obj) of ``model`` rendered alone at
+    ``pose`` (4,4) metres; as the BOP toolkit, px_count_all and bbox_obj include the part
+    outside the image."""
+    shape = silhouette(renderer, model, pose, np.asarray(K, dtype=np.float64), width, height)
+    box = shape.box()
+    bbox_obj = [-1, -1, -1, -1] if box is None else [box[0], box[1], box[2] - box[0], box[3] - box[1]]
+    return shape.in_image(width, height), shape.count, bbox_obj

@@ -49,9 +49,9 @@ def ycbv_keypoints(tmp_path_factory) -> Path:
     """A folder of keypoint files (plain FPS on the surface) for the four ycbv_mini objects, for
     the tests that import those frames for another purpose than keypoint selection: with it,
     `from_ycbv(..., keypoints_dir=...)` runs no SIFT-FPS (tens of seconds per import)."""
-    from kpgen.keypoint_io import points_text
+    from kpgen.keypoints.files import points_text
+    from kpgen.keypoints.select import SelectSettings, plain_fps_keypoints
     from kpgen.mesh import load_model
-    from kpgen.select import SelectSettings, plain_fps_keypoints
 
     folder = tmp_path_factory.mktemp("ycbv_keypoints")
     for mesh in sorted((asset(ASSETS / "ycbv_mini") / "models").glob("*/textured_simple.obj")):

@@ -30,7 +30,7 @@ def example_library(folder, renderer):
     """The built-in examples written to ``folder`` with their SIFT-FPS keypoint files (quick
     settings); the folder, usable as an object library."""
     from kpgen.examples import write_examples
-    from kpgen.keypoint_job import JobSettings, run_and_write
+    from kpgen.keypoints.job import JobSettings, run_and_write
 
     for mesh in write_examples(folder):
         outcome = run_and_write(mesh, JobSettings(views=16, holdout_views=4), None, folder, False, renderer=renderer)
@@ -40,8 +40,8 @@ def example_library(folder, renderer):
 
 def scene_dataset(out, library, count: int, seed: int, **settings):
     """A synthetic dataset of ``count`` scenes (shards of 4) in ``out``; the folder."""
-    from kpgen.datasets.generate import Job, generate
-    from kpgen.datasets.synth import settings_from_dict
+    from kpgen.datasets.synth.generate import Job, generate
+    from kpgen.datasets.synth.settings import settings_from_dict
 
     out.mkdir(parents=True, exist_ok=True)
     generate(Job(library=library, out=out, num_scenes=count, settings=settings_from_dict(settings), seed=seed,

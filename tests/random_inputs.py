@@ -3,8 +3,8 @@ tests and the forward benchmark (which adds this folder to its path)."""
 
 import torch
 
-from kpgen.model.config import FFB6DConfig
-from kpgen.model.inputs import FFB6DInputs
+from kpgen.model.net.config import FFB6DConfig
+from kpgen.model.net.inputs import FFB6DInputs
 
 
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int, max_elements: int = 1 << 24) -> torch.Tensor:

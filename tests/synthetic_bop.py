@@ -4,7 +4,8 @@ annotations, train_pbr round trip): two coloured boxes, four frames in two shard
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from kpgen.datasets.shards import FORMAT, FORMAT_VERSION, Sample, depth_to_mm, shard_name, write_manifest, write_shard
+from kpgen.datasets.store.shards import (FORMAT, FORMAT_VERSION, Sample, depth_to_mm, shard_name, write_manifest,
+                                         write_shard)
 from kpgen.geometry import intrinsics, to_homogeneous
 from kpgen.mesh import load_model
 from kpgen.objects import ObjectRecord

@@ -9,17 +9,16 @@ import numpy as np
 import pytest
 
 from conftest import LMO, SHARED_MESHES, asset, mirror
-from kpgen.datasets.bop import bop_bbox, load_camera, shard_box
-from kpgen.datasets.bop_export import export_bop
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.ply import write_model_ply
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.convert.to_bop import export_bop
+from kpgen.datasets.formats.bop import bop_bbox, load_camera, shard_box
+from kpgen.datasets.formats.ply import write_model_ply
 from kpgen.datasets.library import LibraryObject, library_records
-from kpgen.datasets.shards import (
-    FORMAT, FORMAT_VERSION, Dataset, Sample, depth_to_mm, shard_name, write_manifest, write_shard,
-)
+from kpgen.datasets.store.shards import (Dataset, FORMAT, FORMAT_VERSION, Sample, depth_to_mm, shard_name,
+                                         write_manifest, write_shard)
 from kpgen.errors import InputError
 from kpgen.geometry import intrinsics, to_homogeneous
-from kpgen.keypoint_io import points_text
+from kpgen.keypoints.files import points_text
 from kpgen.mesh import load_model
 from meshes import write_box
 from scipy.spatial.transform import Rotation
@@ -278,6 +277,11 @@ def test_exported_models_are_mm_plys_with_bop_info(round_trip):
     assert info["2"].get("kpgen_symmetric") is True and "kpgen_symmetric" not in info["1"]
     header = (bop / "models" / "obj_000001.ply").read_bytes()[:400]
     assert b"binary_little_endian" in header and b"property uchar red" in header
+    records = sorted((bop / "models").glob("*_keypoints.json"))
+    assert len(records) == 2
+    for record in records:  # each names the exported PLY, not the temporary folder it was written in
+        assert json.loads(record.read_text())["mesh"]["path"] == str(bop / "models" / record.name.replace(
+            "_keypoints.json", ".ply"))
 
 
 def test_grey_images_depth_scale_and_rendered_masks_without_gt_info(round_trip, renderer, tmp_path):

@@ -27,7 +27,7 @@ from plyfile import PlyData
 from scipy.spatial import Delaunay
 
 from kpgen.cli.main import main
-from kpgen.datasets.shards import Dataset, frame_ids, read_manifest, write_manifest, write_shard
+from kpgen.datasets.store.shards import Dataset, frame_ids, read_manifest, write_manifest, write_shard
 from synthetic_bop import FRAMES, H, K, W, synthetic_dataset
 
 # (scene_id, im_id) of samples 0..3: shard 0 with recorded frames, shard 1 without.

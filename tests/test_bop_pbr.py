@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from kpgen.datasets.bop import shard_box
-from kpgen.datasets.bop_export import export_bop
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.shards import Dataset
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.convert.to_bop import export_bop
+from kpgen.datasets.formats.bop import shard_box
+from kpgen.datasets.store.shards import Dataset
 from synthetic_bop import SCENES, synthetic_dataset
 
 DEPTH_SCALE = 0.1  # mm per depth image unit, as BlenderProc's examples write train_pbr depth

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kpgen.datasets.camera_knn import CameraKNN
+from kpgen.model.data.camera_knn import CameraKNN
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
 WIDE = np.array([[160.0, 0.0, 320.0], [0.0, 160.0, 240.0], [0.0, 0.0, 1.0]])  # about 126 degrees across

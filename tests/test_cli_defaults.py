@@ -12,12 +12,12 @@ import click
 import pytest
 
 from kpgen.cli.main import main
-from kpgen.datasets import holefill
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.fit_config import fit_config
-from kpgen.datasets.generate import Job
-from kpgen.detect import DETECTORS
-from kpgen.keypoint_job import JobSettings
+from kpgen.datasets.analysis.fit_config import fit_config
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.synth import holefill
+from kpgen.datasets.synth.generate import Job
+from kpgen.keypoints.detect import DETECTORS
+from kpgen.keypoints.job import JobSettings
 from kpgen.mesh import UNITS
 from kpgen.render.renderer import GL_PLATFORMS
 

@@ -9,9 +9,9 @@ from pycocotools import mask as coco_mask
 from pycocotools.coco import COCO
 from scipy.spatial import Delaunay
 
-from kpgen.datasets.bop_export import export_bop
-from kpgen.datasets.coco import rle_encode
-from kpgen.datasets.shards import Dataset
+from kpgen.datasets.convert.to_bop import export_bop
+from kpgen.datasets.formats.coco import rle_encode
+from kpgen.datasets.store.shards import Dataset
 from kpgen.geometry import project
 from synthetic_bop import FRAMES, H, K, SCENES, W, synthetic_dataset
 

@@ -10,14 +10,14 @@ import pytest
 import torch
 
 from conftest import LMO, asset
-from kpgen.datasets.bop_import import from_bop
+from kpgen.datasets.convert.from_bop import from_bop
 from kpgen.geometry import intrinsics
-from kpgen.model.checkpoint import load_checkpoint
-from kpgen.model.estimate import estimate_poses, kept_instances, oracle_outputs
-from kpgen.model.evaluate import evaluate_checkpoint
-from kpgen.model.predict import predict
+from kpgen.model.eval.evaluate import evaluate_checkpoint
+from kpgen.model.pose.estimator import estimate_poses, kept_instances, oracle_outputs
+from kpgen.model.pose.predict import predict
 from kpgen.model.settings import EstimatorOptions
-from kpgen.model.train import TrainConfig, train
+from kpgen.model.train.checkpoint import load_checkpoint
+from kpgen.model.train.trainer import TrainConfig, train
 from test_bop import precreate_keypoints
 
 SCENE = LMO / "test" / "000002"

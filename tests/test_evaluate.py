@@ -8,14 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from kpgen.datasets.ffb6d_input import FFB6DDataset
-from kpgen.datasets.shards import Dataset
-from kpgen.model import metrics
-from kpgen.model.estimate import estimate_poses, keypoint_table, oracle_outputs
-from kpgen.model.evaluate import estimate_dict, evaluate_csv, frame_ids, library, score_frame
-from kpgen.model.inputs import pipeline_config
-from kpgen.model.config import FFB6DConfig
-from kpgen.model.train import TrainConfig, train
+from kpgen.datasets.store.shards import Dataset
+from kpgen.model.data.dataset import FFB6DDataset
+from kpgen.model.eval import bop_csv, metrics
+from kpgen.model.eval.evaluate import estimate_dict, evaluate_csv, frame_ids, score_frame
+from kpgen.model.net.config import FFB6DConfig, pipeline_config
+from kpgen.model.pose.estimator import estimate_poses, keypoint_table, oracle_outputs
+from kpgen.model.train.trainer import TrainConfig, train
 from meshes import example_library, scene_dataset
 
 CAMERA = [266.6, 266.8, 79.5, 63.5, 160, 128]
@@ -41,7 +40,7 @@ def test_the_oracle_reaches_add_below_1_mm_on_synthetic_scenes(scenes):
     """Ground-truth labels and offsets through clustering, voting and least squares."""
     data, _ = scenes
     dataset = Dataset(data)
-    models = {r.id: r for r in library(dataset)}
+    models = {r.id: r for r in dataset.records()}
     table = keypoint_table(models.values())
     inputs = FFB6DDataset([data], pipeline_config(FFB6DConfig.tiny(n_points=2048)), augment=None)
     checked = 0
@@ -69,7 +68,7 @@ def test_eval_of_shifted_ground_truth_poses_gives_the_shift(scenes, tmp_path):
                          "R": pose[:, :3], "t": pose[:, 3] + shift, "time": 0.1})
     missing = rows.pop()  # one instance without an estimate: a failure
     rows.append(dict(missing, scene_id=99))  # and an estimate for a frame the dataset lacks
-    metrics.write_bop_csv(tmp_path / "shifted.csv", rows)
+    bop_csv.write_bop_csv(tmp_path / "shifted.csv", rows)
     summary = evaluate_csv(tmp_path / "shifted.csv", data, tmp_path / "out")
     n = summary["instances"]
     errors = [0.005] * (n - 1) + [np.inf]
@@ -78,7 +77,7 @@ def test_eval_of_shifted_ground_truth_poses_gives_the_shift(scenes, tmp_path):
     assert "not in the dataset" in summary["notes"][0]
     for name in ("table.json", "table.txt", "accuracy_threshold.png", "poses.json", "results.csv"):
         assert (tmp_path / "out" / name).is_file()
-    written = metrics.read_bop_csv(tmp_path / "out" / "results.csv")
+    written = bop_csv.read_bop_csv(tmp_path / "out" / "results.csv")
     assert len(written) == n - 1
     assert cv2.imread(str(tmp_path / "out" / "accuracy_threshold.png")) is not None
 

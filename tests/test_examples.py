@@ -7,8 +7,8 @@ import trimesh
 
 from kpgen import examples
 from kpgen.geometry import look_at, square_intrinsics
+from kpgen.keypoints.viewpoints import fill_distance
 from kpgen.mesh import load_model
-from kpgen.viewpoints import fill_distance
 
 # documented extents, metres (x, y, z)
 EXTENTS = {"can": (0.066, 0.066, 0.122), "box": (0.150, 0.050, 0.100)}

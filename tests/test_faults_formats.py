@@ -26,13 +26,12 @@ import pytest
 
 from conftest import LMO, asset, mirror
 from disks import SmallDisk
-from kpgen.datasets.bop_import import frame_sample, scan_split
-from kpgen.datasets.inspect import info, show
-from kpgen.datasets.shards import (
-    Dataset, Sample, ShardReader, sha256_file, shard_name, write_manifest, write_shard,
-)
+from kpgen.datasets.convert.from_bop import frame_sample, scan_split
+from kpgen.datasets.store.inspect import info, show
+from kpgen.datasets.store.shards import (Dataset, Sample, ShardReader, sha256_file, shard_name, write_manifest,
+                                         write_shard)
 from kpgen.errors import InputError
-from kpgen.keypoint_io import points_text
+from kpgen.keypoints.files import points_text
 from kpgen.mesh import load_model
 
 SCENE = "000002"  # the LM-O scene of the slice; frame 3 is the one with depth

@@ -160,7 +160,7 @@ def test_keypoint_files_round_trip_bit_exactly(tmp_path):
     """The text files a job caches its keypoints in give back the very floats that went in."""
     import numpy as np
 
-    from kpgen.keypoint_io import points_text, read_points
+    from kpgen.keypoints.files import points_text, read_points
 
     rng = np.random.default_rng(3)
     points = np.concatenate([rng.normal(scale=0.1, size=(500, 3)), rng.normal(scale=1e-7, size=(20, 3)),
@@ -178,7 +178,7 @@ def test_library_keypoints_are_found_by_the_mesh_stem_and_named(references):
         assert re.search(rf"kpgen: {name}: keypoints from \S*{stem}_8_kps.txt", result.stderr), result.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     models = Path(manifest["objects"][0]["mesh"]).parent
-    from kpgen.keypoint_io import read_points
+    from kpgen.keypoints.files import read_points
 
     for entry, stem in zip(manifest["objects"], ("can", "box")):
         assert read_points(models / f"{stem}_8_kps.txt").tolist() == entry["keypoints"]

@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 import torch
 
-from kpgen.datasets.shards import Dataset, ShardReader, UnreadableSample, sha256_file
+from kpgen.datasets.store.shards import Dataset, ShardReader, UnreadableSample, sha256_file
 from kpgen.errors import InputError
-from kpgen.model import metrics
-from kpgen.model.checkpoint import load_checkpoint
-from kpgen.model.evaluate import frame_ids
-from kpgen.model.train import train
+from kpgen.model.eval import bop_csv
+from kpgen.model.eval.evaluate import frame_ids
+from kpgen.model.train.checkpoint import load_checkpoint
+from kpgen.model.train.trainer import train
 from disks import SmallDisk, fill
 from meshes import example_library, scene_dataset
 from test_train import TINY_CAMERA, digest, quick
@@ -313,7 +313,7 @@ def test_a_full_disk_keeps_the_last_checkpoint_and_report_and_a_rerun_with_space
     train([data], data, run, quick(max_steps=1), progress=False)  # last.pt and best.pt of step 1
     size = (run / "last.pt").stat().st_size
     eval_out = small_disk / "eval"
-    csv = metrics.write_bop_csv(tmp_path / "poses.csv", bop_rows(data))
+    csv = bop_csv.write_bop_csv(tmp_path / "poses.csv", bop_rows(data))
     earlier_report = previous_outputs(eval_out)
     fillers = [fill(small_disk, leave=size // 3)]  # room for a line of metrics, not for a checkpoint
     before = snapshot(run)
@@ -348,7 +348,7 @@ def test_train_and_eval_name_the_damaged_shard_and_sample(data, damaged, checkpo
     out = tmp_path / "eval"
     before = previous_outputs(out)
     in_a_worker = train_config(tmp_path / "train.toml", max_steps=4, workers=1)
-    csv = metrics.write_bop_csv(tmp_path / "poses.csv", bop_rows(data))
+    csv = bop_csv.write_bop_csv(tmp_path / "poses.csv", bop_rows(data))
     cases = [
         (["train", "--data", damaged["flipped"], "--val", data, "--out", tmp_path / "run", "--config", in_a_worker],
          [damaged["flipped"] / "shard-00000.h5", "sample 2 is unreadable"]),
@@ -401,7 +401,7 @@ def test_bad_input_is_one_line_naming_file_and_problem(data, damaged, checkpoint
     for name, content in bad_checkpoints.items():
         torch.save(content, tmp_path / name)
 
-    header = ",".join(metrics.BOP_HEADER)
+    header = ",".join(bop_csv.BOP_HEADER)
     good_row = "0,0,1,1.0," + " ".join(["1", "0", "0", "0", "1", "0", "0", "0", "1"]) + ",0 0 600,0.1"
     csvs = {"fields.csv": f"{header}\n{good_row}\n0,1,1,1.0\n",
             "number.csv": f"{header}\n{good_row.replace('600', 'six')}\n",

@@ -1,4 +1,4 @@
-"""The FFB6D input pipeline (kpgen.datasets.ffb6d_input) on analytic RGB-D scenes and a real frame."""
+"""The FFB6D input pipeline (kpgen.model.data.pipeline) on analytic RGB-D scenes and a real frame."""
 
 import json
 
@@ -8,10 +8,12 @@ from scipy.spatial.transform import Rotation
 import pytest
 import torch
 
-from kpgen.datasets.augment import AugmentConfig
-from kpgen.datasets.ffb6d_input import FFB6DDataset, InputConfig, build_inputs, collate, map_size
-from kpgen.datasets.shards import FORMAT, FORMAT_VERSION, Sample, write_manifest, write_shard
+from kpgen.datasets.store.shards import FORMAT, FORMAT_VERSION, Sample, write_manifest, write_shard
 from kpgen.geometry import backproject
+from kpgen.model.data.augment import AugmentConfig
+from kpgen.model.data.dataset import FFB6DDataset, collate
+from kpgen.model.data.pipeline import InputConfig, build_inputs
+from kpgen.model.stages import map_size
 from conftest import LMO, asset
 
 H, W = 480, 640

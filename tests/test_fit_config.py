@@ -1,5 +1,5 @@
-"""`kpgen scenes fit-config` (kpgen.datasets.fit_config) and the support-plane elevation of
-`kpgen.datasets.stats`, against truths made independently: an analytic plane, a synthetic
+"""`kpgen scenes fit-config` (kpgen.datasets.analysis.fit_config) and the support-plane elevation of
+`kpgen.datasets.analysis.stats`, against truths made independently: an analytic plane, a synthetic
 dataset of known elevations and camera, and the ground truth files of the real ycbv_mini frames."""
 
 import tomllib
@@ -12,8 +12,8 @@ from click.testing import CliRunner
 
 from conftest import ASSETS, asset
 from kpgen.cli.main import main
-from kpgen.datasets import fit_config, stats
-from kpgen.datasets.synth import settings_from_dict
+from kpgen.datasets.analysis import fit_config, stats
+from kpgen.datasets.synth.settings import settings_from_dict
 from test_stats import sample, write_dataset
 
 REFERENCE = ASSETS / "ffb6d_reference"
@@ -102,7 +102,7 @@ def test_synthetic_table_scenes_give_their_elevation_and_camera(table_scenes):
 
 @pytest.fixture(scope="module")
 def ycbv(tmp_path_factory, renderer, ycbv_keypoints):
-    from kpgen.datasets.ycbv_import import from_ycbv
+    from kpgen.datasets.convert.from_ycbv import from_ycbv
 
     out = tmp_path_factory.mktemp("ycbv") / "data"
     from_ycbv(asset(YCBV), out, renderer, keypoints_dir=ycbv_keypoints)
@@ -147,12 +147,12 @@ def test_real_ycbv_frames_give_their_camera_distances_counts_and_table(ycbv, tmp
 
 
 def test_written_config_is_read_by_scenes_generate_settings(ycbv, tmp_path):
-    from kpgen.cli.scenes import _read_config
+    from kpgen.datasets.synth.settings import read_config
 
     out = tmp_path / "preset.toml"
     fit = fit_config.fit_config(ycbv)
     fit_config.write_config(fit, out, ycbv)
-    settings = settings_from_dict(_read_config(out), out)
+    settings = settings_from_dict(read_config(out), out)
     # the five frames: half the instances partly hidden, none below 0.5 visible: staged, not piled
     assert (settings.placement, settings.arrangement) == ("table", "staged")
     assert list(settings.intrinsics) == fit.settings["intrinsics"]

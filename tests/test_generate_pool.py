@@ -20,8 +20,8 @@ CONFIG = {"intrinsics": [286.2, 286.8, 161.6, 120.5, 320, 240], "objects_per_sce
 JOB = """
 import json, sys
 from pathlib import Path
-from kpgen.datasets.generate import Job, generate
-from kpgen.datasets.synth import settings_from_dict
+from kpgen.datasets.synth.generate import Job, generate
+from kpgen.datasets.synth.settings import settings_from_dict
 lines = []
 job = Job(library=Path(sys.argv[1]), out=Path(sys.argv[2]), num_scenes=1,
           settings=settings_from_dict(json.loads(sys.argv[3])), seed=3, workers=int(sys.argv[4]))

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from kpgen.fps import farthest_point_sampling
 from kpgen.geometry import (backproject, backproject_pixels, intrinsics, invert, look_at, normals_at,
                             normals_from_depth, pixel_rays, project, to_homogeneous)
-from kpgen.viewpoints import fibonacci_sphere, fill_distance, latlon_grid, view_poses
+from kpgen.keypoints.fps import farthest_point_sampling
+from kpgen.keypoints.viewpoints import fibonacci_sphere, fill_distance, latlon_grid, view_poses
 
 
 def test_known_point_projects_where_the_pinhole_model_says():

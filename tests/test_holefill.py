@@ -1,4 +1,4 @@
-"""Tests of kpgen.datasets.holefill (IP-Basic depth completion).
+"""Tests of kpgen.datasets.synth.holefill (IP-Basic depth completion).
 
 The literal methods ("ffb6d", "multiscale", "fast") are checked against values derived by hand
 from the published code (kujason/ip_basic depth_map_utils.py; depth_map_utils_ycb.py of
@@ -19,7 +19,7 @@ import scipy.io
 from scipy import ndimage
 
 from conftest import ASSETS, LMO, asset
-from kpgen.datasets.holefill import BLURS, DEFAULT_METHOD, KITTI, METHODS, YCB, fill_depth
+from kpgen.datasets.synth.holefill import BLURS, DEFAULT_METHOD, KITTI, METHODS, YCB, fill_depth
 
 LITERAL = ("ffb6d", "multiscale", "fast")
 SCALED = ("multiscale-scaled", "fast-scaled")

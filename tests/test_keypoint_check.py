@@ -14,17 +14,16 @@ from click.testing import CliRunner
 from conftest import ASSETS, LMO, asset, mirror
 from kpgen.cli.main import main
 from kpgen.constants import VISIB_TOLERANCE_MM
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.keypoint_check import (
-    chance_level, check_keypoints, detection_region, hits, read_keypoint_file, visible_keypoints,
-)
+from kpgen.datasets.analysis.keypoint_check import (chance_level, check_keypoints, detection_region, hits,
+                                                    read_keypoint_file, visible_keypoints)
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.convert.from_ycbv import from_ycbv
 from kpgen.datasets.library import surface_distances
-from kpgen.datasets.shards import Dataset, Sample, mm_to_depth, shard_name, write_manifest, write_shard
-from kpgen.datasets.ycbv_import import from_ycbv
-from kpgen.detect import detect, make_detector
+from kpgen.datasets.store.shards import Dataset, Sample, mm_to_depth, shard_name, write_manifest, write_shard
 from kpgen.errors import InputError
 from kpgen.geometry import invert, pixel_rays, to_homogeneous, transform
-from kpgen.lift import SurfaceCaster
+from kpgen.keypoints.detect import detect, make_detector
+from kpgen.keypoints.lift import SurfaceCaster
 from kpgen.objects import ObjectRecord
 
 REFERENCE = ASSETS / "ffb6d_reference"
@@ -62,7 +61,7 @@ def instance_of(dataset_dir, obj_id: int, index: int = 0):
 
 def sift_detections(sample, mask) -> np.ndarray:
     """(D,2) SIFT detections of the real image on the mask dilated by the radius, as the check
-    finds them (kpgen.detect with kpgen select's detector)."""
+    finds them (kpgen.keypoints.detect with kpgen select's detector)."""
     return detect(make_detector("sift"), sample.rgb, detection_region(mask, RADIUS)).uv
 
 

@@ -7,7 +7,7 @@ import numpy as np
 
 from conftest import LMO, asset
 from kpgen.datasets.library import read_library
-from kpgen.model import metrics
+from kpgen.model.eval import metrics
 
 
 def bop_models(tmp_path, symmetric_ids=()):

@@ -5,7 +5,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from kpgen.geometry import intrinsics, project, to_homogeneous
-from kpgen.lift import SurfaceCaster
+from kpgen.keypoints.lift import SurfaceCaster
 from kpgen.mesh import model_from_trimesh
 from meshes import box_model
 
@@ -183,13 +183,13 @@ def test_a_mixed_part_matches_an_independent_ray_caster():
 
 
 def test_a_large_mesh_casts_with_open3d_and_agrees_with_the_numpy_caster(monkeypatch):
-    import kpgen.lift
+    import kpgen.keypoints.lift
 
     sphere = _model(trimesh.creation.icosphere(subdivisions=4, radius=0.1))  # 5120 triangles
     pose = to_homogeneous(Rotation.from_euler("xyz", [30, -10, 5], degrees=True).as_matrix(), [0, 0, 0.5])
     uv = np.random.default_rng(4).uniform(150, 490, (3000, 2))
     exact = SurfaceCaster(sphere).depth_at(K, pose, uv)
-    monkeypatch.setattr(kpgen.lift, "OPEN3D_ABOVE_FACES", 5000)
+    monkeypatch.setattr(kpgen.keypoints.lift, "OPEN3D_ABOVE_FACES", 5000)
     large = SurfaceCaster(sphere)
     assert large._bvh is not None
     bvh = large.depth_at(K, pose, uv)

@@ -18,18 +18,15 @@ import pytest
 
 from conftest import ASSETS, LMO, asset, mirror
 from test_bop import precreate_keypoints
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.library import (
-    LibraryObject, OFF_MESH_TOLERANCE, ffb6d_point_files, library_records, read_library, surface_distances,
-)
-from kpgen.datasets.linemod import (
-    OBJECT_NAMES, load_gt, load_info, load_models_info, load_split, save_gt, save_info, save_models_info,
-    save_split,
-)
-from kpgen.datasets.linemod_import import from_linemod, scan_linemod
-from kpgen.datasets.shards import Dataset, shard_name, write_manifest
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.convert.from_linemod import from_linemod, scan_linemod
+from kpgen.datasets.formats.linemod import (OBJECT_NAMES, load_gt, load_info, load_models_info, load_split, save_gt,
+                                            save_info, save_models_info, save_split)
+from kpgen.datasets.library import (LibraryObject, OFF_MESH_TOLERANCE, ffb6d_point_files, library_records,
+                                    read_library, surface_distances)
+from kpgen.datasets.store.shards import Dataset, shard_name, write_manifest
 from kpgen.errors import InputError
-from kpgen.keypoint_io import points_text, read_points
+from kpgen.keypoints.files import points_text, read_points
 from kpgen.mesh import load_model
 
 FFB6D = ASSETS / "ffb6d_reference"

@@ -18,8 +18,8 @@ from scipy.spatial.transform import Rotation
 
 from conftest import SHARED_MESHES, asset
 from kpgen.mesh import load_model
-from kpgen.model import metrics
-from kpgen.model.evaluate import score_frame
+from kpgen.model.eval import metrics
+from kpgen.model.eval.evaluate import score_frame
 from kpgen.objects import ObjectRecord
 
 

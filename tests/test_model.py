@@ -1,4 +1,4 @@
-"""FFB6D network (kpgen.model.ffb6d): shapes, parameter count, gradients, fusion switches,
+"""FFB6D network (kpgen.model.net.ffb6d): shapes, parameter count, gradients, fusion switches,
 determinism, backbone loading and the in-model RGB normalisation. CPU only, fast."""
 
 from __future__ import annotations
@@ -8,11 +8,11 @@ import math
 import pytest
 import torch
 
-from kpgen.model.config import FFB6DConfig
-from kpgen.model.ffb6d import FFB6D, OFFICIAL_YCB_PARAMETERS, describe, parameter_counts
-from kpgen.model.inputs import FFB6DInputs
+from kpgen.model.net.config import FFB6DConfig
+from kpgen.model.net.ffb6d import FFB6D, OFFICIAL_YCB_PARAMETERS, describe, parameter_counts
+from kpgen.model.net.inputs import FFB6DInputs
 from random_inputs import random_inputs
-from kpgen.model.resnet import load_backbone, resnet34
+from kpgen.model.net.resnet import load_backbone, resnet34
 
 TINY_HW, TINY_N = (64, 80), 1024
 YCB_HW, YCB_N = (120, 160), 1024
@@ -67,7 +67,7 @@ def _check_outputs(out, b, cfg, n):
 
 def test_tiny_shapes(tiny_inputs):
     cfg = FFB6DConfig.tiny()
-    tiny_inputs.validate(cfg, check_ranges=True)
+    tiny_inputs.check(cfg, check_ranges=True)
     with torch.no_grad():
         out = FFB6D(cfg).eval()(tiny_inputs)
     _check_outputs(out, 2, cfg, TINY_N)
@@ -76,8 +76,9 @@ def test_tiny_shapes(tiny_inputs):
 def test_the_network_stages_follow_the_one_fusion_table(ycb_model):
     """Each CNN stage gives the map size of its row of FUSIONS, and the input pipeline, the
     configuration and the validation read the same rows."""
-    from kpgen.datasets.ffb6d_input import FUSIONS, InputConfig
-    from kpgen.model.inputs import pipeline_config
+    from kpgen.model.data.pipeline import InputConfig
+    from kpgen.model.net.config import pipeline_config
+    from kpgen.model.stages import FUSIONS
 
     h, w = YCB_HW
     stages = ycb_model.config.fusion_stages(h, w)
@@ -97,7 +98,7 @@ def test_the_network_stages_follow_the_one_fusion_table(ycb_model):
 def test_ycb_shapes_small_image(ycb_model):
     cfg = ycb_model.config
     inputs = random_inputs(cfg, 1, *YCB_HW, YCB_N, generator=2)
-    inputs.validate(cfg, check_ranges=True)
+    inputs.check(cfg, check_ranges=True)
     with torch.no_grad():
         out = ycb_model(inputs)
     _check_outputs(out, 1, cfg, YCB_N)
@@ -249,7 +250,7 @@ def test_random_inputs_are_valid_knn(tiny_inputs):
     v, u = x.choose // w, x.choose % w
     assert int(v.max()) < h and int(u.max()) < w
     with pytest.raises(ValueError, match="neighbors"):
-        FFB6DInputs(**{**vars(x), "neighbors": [t[..., :8] for t in x.neighbors]}).validate(cfg)
+        FFB6DInputs(**{**vars(x), "neighbors": [t[..., :8] for t in x.neighbors]}).check(cfg)
 
 
 def _torchvision_resnet34_keys() -> list[str]:

@@ -17,9 +17,10 @@ from kpgen.mesh import load_model, model_from_trimesh
 
 pytest.importorskip("pybullet", reason="placement 'physics' needs pybullet")
 
-from kpgen.datasets.physics import drop_poses, settle  # noqa: E402
-from kpgen.datasets.presets import PRESETS, preset  # noqa: E402
-from kpgen.datasets.synth import make_assets, render_sample, sample_scene, settings_from_dict  # noqa: E402
+from kpgen.datasets.synth.physics import drop_poses, settle  # noqa: E402
+from kpgen.datasets.synth.presets import PRESETS, preset  # noqa: E402
+from kpgen.datasets.synth.scene import make_assets, render_sample, sample_scene  # noqa: E402
+from kpgen.datasets.synth.settings import settings_from_dict  # noqa: E402
 from kpgen.timing import StageTimer  # noqa: E402
 
 TOLERANCE_M = 0.003
@@ -88,8 +89,8 @@ import sys, numpy as np
 sys.path.insert(0, 'tests')
 from test_physics import _pile
 from conftest import SHARED_MESHES
+from kpgen.datasets.synth.physics import settle
 from kpgen.mesh import load_model
-from kpgen.datasets.physics import settle
 models, start = _pile([load_model(SHARED_MESHES[n]) for n in ("ape", "can", "duck")])
 sys.stdout.buffer.write(np.stack(settle(models, start)).tobytes())
 """
@@ -108,7 +109,7 @@ def test_same_start_same_bytes_in_this_and_another_process(lmo_models):
 def test_importing_pybullet_prints_nothing():
     # pybullet's C code prints "pybullet build time: ..." on import (stderr today, stdout in
     # older versions), into the output of every kpgen process that places objects by physics.
-    code = "from kpgen.datasets.physics import _pybullet; p = _pybullet(); p.disconnect(p.connect(p.DIRECT))"
+    code = "from kpgen.datasets.synth.physics import _pybullet; p = _pybullet(); p.disconnect(p.connect(p.DIRECT))"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, check=True)
     assert (result.stdout, result.stderr) == (b"", b"")
 

@@ -8,12 +8,13 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from conftest import SHARED_MESHES, asset
-from kpgen.model import voting
 from kpgen.geometry import to_homogeneous, transform
-from kpgen.model.fitting import fit_rigid, pose_from_keypoints, rotation_error_deg
-from kpgen.model.metrics import (accuracy_by_visibility, accuracy_threshold_plot, accuracy_under, add, add_01d,
-                                 add_or_adds, adds, auc, keypoint_error, per_object_table, read_bop_csv,
-                                 write_bop_csv)
+from kpgen.model.eval.bop_csv import read_bop_csv, write_bop_csv
+from kpgen.model.eval.metrics import (accuracy_by_visibility, accuracy_under, add, add_01d, add_or_adds, adds, auc,
+                                      keypoint_error, per_object_table)
+from kpgen.model.eval.plots import accuracy_threshold_plot
+from kpgen.model.pose import voting
+from kpgen.model.pose.fitting import fit_rigid, pose_from_keypoints, rotation_error_deg
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -380,7 +381,7 @@ def test_voting_on_cuda_matches_cpu():
 @pytest.mark.parametrize("with_normals", [True, False])
 def test_icp_improves_a_perturbed_pose(with_normals):
     pytest.importorskip("open3d")
-    from kpgen.model.refine import refine_icp
+    from kpgen.model.pose.refine import refine_icp
 
     rng = np.random.default_rng(19)
     mesh, surface = sample_mesh(asset(SHARED_MESHES["ape"]), 6000, rng)
@@ -398,8 +399,8 @@ def test_icp_improves_a_perturbed_pose(with_normals):
 
 
 def test_accuracy_threshold_plot_without_matplotlib(tmp_path):
-    from kpgen.model import metrics
+    from kpgen.model.eval import plots
 
-    data = {"a": metrics.accuracy_curve([0.01, 0.03, 0.2])}
-    path = metrics._plot_cv2(data, {"a": "a (AUC 50)"}, tmp_path / "cv.png", 0.1, "curve")
+    data = {"a": plots.accuracy_curve([0.01, 0.03, 0.2])}
+    path = plots._plot_cv2(data, {"a": "a (AUC 50)"}, tmp_path / "cv.png", 0.1, "curve")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from conftest import ASSETS, LMO, asset, mirror
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.ycbv_import import from_ycbv
-from kpgen.datasets.shards import Dataset, write_manifest
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.convert.from_ycbv import from_ycbv
+from kpgen.datasets.store.shards import Dataset, write_manifest
 from kpgen.errors import InputError
-from kpgen.model import metrics, protocols
-from kpgen.model.evaluate import evaluate_csv, frame_ids
+from kpgen.model.eval import bop_csv, metrics, plots, protocols
+from kpgen.model.eval.evaluate import evaluate_csv, frame_ids
 from test_bop import precreate_keypoints
 
 T = metrics.AUC_MAX_THRESHOLD
@@ -50,13 +50,13 @@ def test_the_plot_label_gives_the_area_of_the_curve_it_draws(tmp_path):
     `accuracy_curve` and the legend of `curve_label`; the legend's number is that polyline's area."""
     rng = np.random.default_rng(3)
     curves = {"ADD-S": np.r_[rng.uniform(0, 0.12, 40), np.inf], "one": [0.065], "steps": [0.0, 0.0, 0.05, 0.1]}
-    path = metrics.accuracy_threshold_plot(curves, tmp_path / "plot.png")
+    path = plots.accuracy_threshold_plot(curves, tmp_path / "plot.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for name, errors in curves.items():
-        x, y = metrics.accuracy_curve(errors)
+        x, y = plots.accuracy_curve(errors)
         assert x[0] == 0.0 and x[-1] == T and np.all(np.diff(x) >= 0)
         drawn = 100 * np.trapezoid(y / 100, x) / T  # percent of the square 0..0.1 m x 0..100 %
-        label = metrics.curve_label(name, errors)
+        label = plots.curve_label(name, errors)
         assert float(re.search(r"area ([\d.]+)", label).group(1)) == pytest.approx(drawn, abs=0.05)
         assert drawn == pytest.approx(metrics.auc(errors, method="exact"), abs=1e-9)
         assert label.endswith(f"n={len(errors)}")
@@ -64,7 +64,7 @@ def test_the_plot_label_gives_the_area_of_the_curve_it_draws(tmp_path):
         for tau in np.linspace(0, T, 37):
             assert np.interp(tau, x, y, right=np.nan) == pytest.approx(
                 100 * np.mean(np.asarray(errors) <= tau), abs=1e-9) or tau in x
-    assert metrics.curve_label("one", [0.065]) == "one: area 35.0 (VOCap 100.0), n=1"
+    assert plots.curve_label("one", [0.065]) == "one: area 35.0 (VOCap 100.0), n=1"
 
 
 # --- the real LM-O frame ----------------------------------------------------------------------
@@ -89,7 +89,7 @@ def _rows(frames: dict) -> list:
 
 def write_poses(path, lmo, frames: dict):
     """``frames``: frame id -> {obj_id: offset m}; the LM-O ground truth moved by the offsets."""
-    return metrics.write_bop_csv(path, _rows({f: (lmo["gt"], offsets) for f, offsets in frames.items()}))
+    return bop_csv.write_bop_csv(path, _rows({f: (lmo["gt"], offsets) for f, offsets in frames.items()}))
 
 
 def test_the_importer_names_the_frame_as_bop_does(lmo):
@@ -221,7 +221,7 @@ def test_ycbv_protocol_on_the_real_frames(ycbv, tmp_path):
     (tmp_path / "keyframe.txt").write_text("0001/000002\n0001/000004\n")
     for name, d in (("gt", 0.0), ("moved", 0.03)):
         rows = _rows({f: (gt, {o: d for o, _ in gt}) for f, gt in truth.items()})
-        metrics.write_bop_csv(tmp_path / f"{name}.csv", rows)
+        bop_csv.write_bop_csv(tmp_path / f"{name}.csv", rows)
         result = kpgen("eval", "--poses", tmp_path / f"{name}.csv", "--data", data, "--out", tmp_path / name,
                        "--protocol", "ycbv", "--keyframes", tmp_path / "keyframe.txt", "--reference", "ffb6d")
         assert result.returncode == 0, result.stderr

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from conftest import LMO, asset
 from kpgen.geometry import intrinsics, pixel_rays, square_intrinsics, to_homogeneous
-from kpgen.lift import SurfaceCaster
+from kpgen.keypoints.lift import SurfaceCaster
 from kpgen.mesh import load_model
 from kpgen.render.renderer import Light
 from meshes import box_model

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from conftest import SHARED_MESHES, asset
-from kpgen.datasets.generate import Job, generate, sample_seed
-from kpgen.datasets.inspect import info, show, verify
-from kpgen.datasets.sensor import SensorModel, noise_bound
-from kpgen.datasets.shards import Dataset, mm_to_depth
-from kpgen.datasets.synth import SceneSettings, settings_from_dict
+from kpgen.datasets.store.inspect import info, show, verify
+from kpgen.datasets.store.shards import Dataset, mm_to_depth
+from kpgen.datasets.synth.generate import Job, generate, sample_seed
+from kpgen.datasets.synth.sensor import SensorModel, noise_bound
+from kpgen.datasets.synth.settings import SceneSettings, settings_from_dict
 from kpgen.geometry import to_homogeneous
+from kpgen.keypoints.job import JobSettings, run_and_write
 from kpgen.mesh import load_model
-from kpgen.keypoint_job import JobSettings, run_and_write
 from meshes import example_library
 
 SMALL_CAMERA = [286.2, 286.8, 161.6, 120.5, 320, 240]  # LineMOD's K at half resolution

@@ -13,9 +13,9 @@ import trimesh
 
 from conftest import SHARED_MESHES, asset
 from kpgen.examples import write_examples
-from kpgen.keypoint_io import read_points
+from kpgen.keypoints.files import read_points
+from kpgen.keypoints.job import JobSettings, run_and_write
 from kpgen.mesh import load_model
-from kpgen.keypoint_job import JobSettings, run_and_write
 
 FAST = ["--views", "32", "--holdout-views", "12"]
 TEXTURED = ["fuze", "banana", "gltf_duck"]

@@ -10,8 +10,8 @@ from click.testing import CliRunner
 
 from conftest import LMO, SHARED_MESHES, asset, mirror
 from kpgen.cli.main import main
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.keypoint_check import check_keypoints, read_keypoint_file
+from kpgen.datasets.analysis.keypoint_check import check_keypoints, read_keypoint_file
+from kpgen.datasets.convert.from_bop import from_bop
 
 DUCK = 9
 FAST = ["-n", "8", "--views", "12", "--holdout-views", "4", "--image-size", "160", "--focal-px", "2500",

@@ -9,13 +9,13 @@ import pytest
 import trimesh
 
 from conftest import SHARED_MESHES, asset
-from kpgen.appearance import crease_normals
-from kpgen.degrade import Degradation, add_noise, degrade, expose, gaussian_blur, jpeg_roundtrip
-from kpgen.keypoint_io import read_points
-from kpgen.keypoint_job import JobSettings, camera_setup, holdout_poses, image_side, run_and_write, selection_poses
 from kpgen.datasets.library import surface_distances
+from kpgen.degrade import Degradation, add_noise, degrade, expose, gaussian_blur, jpeg_roundtrip
+from kpgen.keypoints.appearance import crease_normals
+from kpgen.keypoints.files import read_points
+from kpgen.keypoints.job import JobSettings, camera_setup, holdout_poses, image_side, run_and_write, selection_poses
+from kpgen.keypoints.viewpoints import elevations_deg
 from kpgen.mesh import load_model
-from kpgen.viewpoints import elevations_deg
 
 SMALL = dict(views=32, holdout_views=12, image_size=240)
 

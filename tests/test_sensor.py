@@ -1,4 +1,4 @@
-"""Tests of kpgen.datasets.sensor (RGB-D sensor model) against analytic truth."""
+"""Tests of kpgen.datasets.synth.sensor (RGB-D sensor model) against analytic truth."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from kpgen.datasets.sensor import (
+from kpgen.datasets.synth.sensor import (
     KINDS,
     SensorModel,
     apply_sensor,

@@ -9,13 +9,11 @@ from click.testing import CliRunner
 
 from conftest import ASSETS, LMO, asset, mirror
 from kpgen.cli.main import main
-from kpgen.datasets.bop_import import from_bop
-from kpgen.datasets.sensor import SensorModel, apply_sensor, sensor_from_toml
-from kpgen.datasets.sensor_stats import (
-    MAX_EDGE_PX, dataset_stats, edge_distance, edge_profile, fit_dataset, fit_sensor, frame_stats, hole_areas,
-    noise_table,
-)
-from kpgen.datasets.ycbv_import import from_ycbv
+from kpgen.datasets.analysis.sensor_fit import (MAX_EDGE_PX, edge_distance, edge_profile, fit_dataset, fit_sensor,
+                                                frame_stats, hole_areas, noise_table, sensor_stats)
+from kpgen.datasets.convert.from_bop import from_bop
+from kpgen.datasets.convert.from_ycbv import from_ycbv
+from kpgen.datasets.synth.sensor import SensorModel, apply_sensor, sensor_from_toml
 from kpgen.errors import InputError
 
 H, W = 240, 320
@@ -108,7 +106,7 @@ def real(tmp_path_factory, renderer, ycbv_keypoints):
 def test_fit_round_trip_on_rendered_depth_of_real_scenes(real, renderer):
     truth = SensorModel.structured_light(sigma_base_m=0.002, edge_dropout=0.6, edge_width_px=1,
                                          hole_fraction=0.03, hole_size_px=6.0)
-    _, simulated = dataset_stats(real["ycbv"], renderer, simulate=truth, seed=2)
+    _, simulated = sensor_stats(real["ycbv"], renderer, simulate=truth, seed=2)
     fitted = fit_sensor(simulated)  # its base keeps sigma_quadratic 0.0015: frames span 0.85-1.15 m
     assert fitted.sigma_base_m == pytest.approx(0.002, abs=0.0003)
     assert fitted.edge_width_px == 1 and fitted.edge_dropout == pytest.approx(0.6, abs=0.05)
@@ -118,7 +116,7 @@ def test_fit_round_trip_on_rendered_depth_of_real_scenes(real, renderer):
 
 def test_real_frames_give_plausible_figures(real, renderer):
     for name, folder in real.items():
-        stats, _ = dataset_stats(folder, renderer)
+        stats, _ = sensor_stats(folder, renderer)
         rows = [r for r in noise_table(stats) if r["pixels"] >= 1000]
         assert rows, name
         for row in rows:  # Kinect / Xtion at about 1 m: a few millimetres
@@ -149,14 +147,14 @@ def test_cli_fit_writes_a_loadable_sensor_file(real, tmp_path):
 
 def test_scene_settings_take_a_fitted_sensor_file(tmp_path):
     """`sensor = "x.toml"` in the scene settings is that file's SensorModel; a bad one is one line."""
-    from kpgen.datasets.sensor import sensor_toml
-    from kpgen.datasets.synth import _sensor_model, settings_from_dict
+    from kpgen.datasets.synth.sensor import sensor_toml
+    from kpgen.datasets.synth.settings import sensor_model, settings_from_dict
 
     fitted = dataclasses.replace(SensorModel.structured_light(), sigma_base_m=0.004, hole_fraction=0.05)
     path = tmp_path / "sensor.toml"
     path.write_text(sensor_toml(fitted))
     settings = settings_from_dict({"sensor": str(path)})
-    assert _sensor_model(settings.sensor) == fitted
+    assert sensor_model(settings.sensor) == fitted
     with pytest.raises(InputError, match="nor a sensor .toml file"):
         settings_from_dict({"sensor": "kinect"})
     (tmp_path / "bad.toml").write_text("[sensor]\nsigma_base_m = 'loud'\n")

@@ -1,4 +1,4 @@
-"""Scene statistics (kpgen.datasets.stats, `kpgen shards stats`) against hand-computed values."""
+"""Scene statistics (kpgen.datasets.analysis.stats, `kpgen shards stats`) against hand-computed values."""
 
 import json
 
@@ -9,8 +9,8 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import ks_2samp, wasserstein_distance
 
 from conftest import LMO, asset, mirror
-from kpgen.datasets import stats
-from kpgen.datasets.shards import FORMAT, FORMAT_VERSION, Sample, shard_name, write_manifest, write_shard
+from kpgen.datasets.analysis import stats
+from kpgen.datasets.store.shards import FORMAT, FORMAT_VERSION, Sample, shard_name, write_manifest, write_shard
 
 H, W = 6, 8
 K = np.float32([[500, 0, 4], [0, 500, 3], [0, 0, 1]])
@@ -144,7 +144,7 @@ def test_cli_writes_json_and_one_picture(known, tmp_path):
 
 
 def test_real_lmo_frame_gives_its_scene_gt_info_visib_fractions(tmp_path, renderer):
-    from kpgen.datasets.bop_import import from_bop
+    from kpgen.datasets.convert.from_bop import from_bop
     from test_bop import precreate_keypoints
 
     linked = mirror(asset(LMO), tmp_path / "bop_lmo_mini")
@@ -168,7 +168,8 @@ def test_table_scene_elevation_is_replayed_from_the_seed_and_refused_when_poses_
     """Layouts of `kpgen scenes generate` with the elevation fixed at 40 degrees (stored with
     blank images): the statistic gives the configured 40; a changed pose makes it unknown."""
     from kpgen.datasets.library import LibraryObject, library_records
-    from kpgen.datasets.synth import SceneSettings, make_assets, sample_scene, settings_dict
+    from kpgen.datasets.synth.scene import make_assets, sample_scene
+    from kpgen.datasets.synth.settings import SceneSettings, settings_dict
     from meshes import write_box
     from test_bop import precreate_keypoints
 

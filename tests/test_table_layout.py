@@ -11,12 +11,13 @@ import pytest
 import trimesh
 
 from conftest import ASSETS, asset
+from kpgen.datasets.store.shards import Dataset
+from kpgen.datasets.synth.presets import preset
+from kpgen.datasets.synth.scene import make_assets, render_sample, sample_scene
+from kpgen.datasets.synth.settings import settings_from_dict
 from kpgen.errors import InputError
 from kpgen.geometry import convex_outline, invert, outlines_apart
 from kpgen.mesh import load_model, model_from_trimesh
-from kpgen.datasets.presets import preset
-from kpgen.datasets.shards import Dataset
-from kpgen.datasets.synth import make_assets, render_sample, sample_scene, settings_from_dict
 
 YCBV_MODELS = ASSETS / "ycbv_mini" / "models"
 YCBV_NAMES = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "006_mustard_bottle")

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from kpgen.errors import InputError
-from kpgen.model.checkpoint import load_checkpoint
-from kpgen.model.train import TrainConfig, read_train_config, train
+from kpgen.model.train.checkpoint import load_checkpoint
+from kpgen.model.train.trainer import TrainConfig, read_train_config, train
 from meshes import example_library, scene_dataset
 
 TINY_CAMERA = [133.3, 133.4, 39.5, 31.5, 80, 64]
@@ -92,7 +92,7 @@ def test_torchrun_with_two_cpu_processes_keeps_the_replicas_equal(tiny_data, tmp
         import hashlib, os, sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_train import digest, quick
-        from kpgen.model.train import train
+        from kpgen.model.train.trainer import train
         result = train([{str(train_dir)!r}], {str(val_dir)!r}, {str(tmp_path / "run")!r},
                        quick(max_steps=3), progress=False)
         rank = os.environ["RANK"]
@@ -145,7 +145,7 @@ def test_print_config_lists_every_setting_with_its_default_and_meaning(tmp_path)
 
 
 def test_a_settings_file_round_trips_and_bad_resolutions_are_refused(tmp_path):
-    from kpgen.model.train import config_text
+    from kpgen.model.train.trainer import config_text
 
     changed = TrainConfig(resolution=(240, 320), resize="crop", max_minutes=8.0, val_frames=16)
     (tmp_path / "train.toml").write_text(config_text(changed))
@@ -181,7 +181,7 @@ def test_the_cli_budget_option_overrides_the_settings_file_and_says_why_it_stopp
     from click.testing import CliRunner
 
     from kpgen.cli.model import train_command
-    from kpgen.model.train import config_text
+    from kpgen.model.train.trainer import config_text
 
     train_dir, val_dir = tiny_data
     (tmp_path / "train.toml").write_text(config_text(quick(max_steps=40, max_minutes=30.0)))
@@ -194,7 +194,7 @@ def test_the_cli_budget_option_overrides_the_settings_file_and_says_why_it_stopp
 
 
 def test_the_validation_subset_is_fixed_by_the_seed():
-    from kpgen.model.train import validation_indices
+    from kpgen.model.train.trainer import validation_indices
 
     first = validation_indices(60, 8, seed=3)
     assert first == validation_indices(60, 8, seed=3) == sorted(set(first)) and len(first) == 8
@@ -203,9 +203,9 @@ def test_the_validation_subset_is_fixed_by_the_seed():
 
 
 def test_a_network_trained_at_a_lower_resolution_is_evaluated_at_it(tiny_data, tmp_path):
-    from kpgen.datasets.ffb6d_input import FFB6DDataset
-    from kpgen.model.estimate import PoseEstimator
-    from kpgen.model.inputs import pipeline_config
+    from kpgen.model.data.dataset import FFB6DDataset
+    from kpgen.model.net.config import pipeline_config
+    from kpgen.model.pose.estimator import PoseEstimator
 
     train_dir, val_dir = tiny_data
     config = quick(max_steps=2, resolution=(48, 64))  # the data are 64 x 80 pixels
@@ -222,7 +222,7 @@ def test_a_network_trained_at_a_lower_resolution_is_evaluated_at_it(tiny_data, t
 
 
 def test_a_checkpoint_from_before_the_resolution_setting_resumes(tiny_data, tmp_path):
-    from kpgen.model.checkpoint import save_checkpoint
+    from kpgen.model.train.checkpoint import save_checkpoint
 
     train_dir, val_dir = tiny_data
     train([train_dir], val_dir, tmp_path / "run", quick(max_steps=1), progress=False)

@@ -1,4 +1,4 @@
-"""The training resolution (`kpgen.datasets.ffb6d_input.fit_frame`) against the renderer: a
+"""The training resolution (`kpgen.model.data.pipeline.fit_frame`) against the renderer: a
 frame downscaled or cropped, with its intrinsics, must show what a camera with those
 intrinsics sees at the new size (the ground-truth pose projects onto the resized masks)."""
 
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from kpgen.datasets.ffb6d_input import (InputConfig, crop_origin, fit_frame, frame_inputs, nearest_sources,
-                                        scaled_intrinsics)
 from kpgen.geometry import intrinsics, project, to_homogeneous
 from kpgen.mesh import sample_surface
+from kpgen.model.data.pipeline import (InputConfig, crop_origin, fit_frame, frame_inputs, nearest_sources,
+                                       scaled_intrinsics)
 from meshes import box_model
 
 K = intrinsics(400.0, 410.0, 122.8, 93.4)  # a principal point off the centre, off the pixel grid

@@ -10,11 +10,11 @@ import pytest
 import scipy.io
 
 from conftest import ASSETS, asset, mirror
-from kpgen.datasets.inspect import verify
+from kpgen.datasets.convert.from_ycbv import from_ycbv, scan_ycbv
+from kpgen.datasets.formats.ycbv import DATA_SYN_SCENE, FrameId, load_image_set, load_meta
 from kpgen.datasets.library import surface_distances
-from kpgen.datasets.shards import Dataset, read_manifest, shard_name
-from kpgen.datasets.ycbv import DATA_SYN_SCENE, FrameId, load_image_set, load_meta
-from kpgen.datasets.ycbv_import import from_ycbv, scan_ycbv
+from kpgen.datasets.store.inspect import verify
+from kpgen.datasets.store.shards import Dataset, read_manifest, shard_name
 from kpgen.errors import InputError
 from kpgen.geometry import to_homogeneous
 from kpgen.mesh import load_model
@@ -120,7 +120,7 @@ def test_verify_passes(imported, renderer):
 
 
 def test_eval_of_the_meta_mat_poses_gives_100(imported, tmp_path):
-    from kpgen.model.evaluate import evaluate_csv, frame_ids
+    from kpgen.model.eval.evaluate import evaluate_csv, frame_ids
 
     out, _ = imported
     lines = ["scene_id,im_id,obj_id,score,R,t,time"]

@@ -1,0 +1,1 @@
+"""Synthetic scenes: settings, placement, physics, textures, presets, sensor depth, hole filling and the generate job."""
