@@ -76,6 +76,19 @@ def export_bop_command(dataset, bop_dir, split):
     click.echo(json.dumps(summary, indent=2, default=str))
 
 
+@shards.command("export-linemod")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--split", default="train", show_default=True, type=click.Choice(["train", "test"]),
+              help="The list (train.txt or test.txt) of each object folder that names all its frames; "
+                   "the other is written empty.")
+def export_linemod_command(dataset, out, split):
+    """Write the dataset in LineMOD's preprocessed layout (data/NN/, models/ in mm, kps_orb9_fps/)."""
+    from kpgen.datasets.convert.to_linemod import export_linemod
+
+    _print_summary(export_linemod(dataset, out, split=split))
+
+
 @shards.command("from-bop")
 @click.argument("bop_dir", type=click.Path(path_type=Path))
 @click.option("--split", required=True, help="BOP split folder, e.g. test, train_pbr, train_real.")

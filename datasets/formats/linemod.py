@@ -9,6 +9,10 @@ The layout (lengths in millimetres on disk; NN = object id, two digits; XXXX = f
     ROOT/data/NN/train.txt, test.txt   frame numbers, one per line
     ROOT/models/obj_NN.ply, models_info.yml  {obj_id: {diameter, min_x.., size_x..}} (mm)
 
+The models are ASCII PLY files whose fourth line is ``element vertex N``: the loaders' own
+``ply_vtx`` (FFB6D, PVN3D, DenseFusion) reads the count there and then ``x y z`` from the
+first three numbers of each vertex line; `save_model_ply` writes them so.
+
 Folder NN holds the frames of object NN's sequence; its ``mask/`` images are the mask of
 object NN only (white on black; FFB6D reads them as ``value > 0``). Its gt.yml lists object
 NN per frame, except folder 02 (benchvise), whose frames are LineMOD-Occluded's and list
@@ -23,11 +27,12 @@ import numpy as np
 import yaml
 
 from kpgen.datasets.formats.bop import camera_matrix, check_depth_scale, gt_entry
+from kpgen.datasets.formats.ply import UNCOLOURED_GREY, sample_texture, vertex_normals
 from kpgen.errors import InputError
 from kpgen.io import write_atomic
 
 __all__ = ["OBJECT_NAMES", "SYMMETRIC_IDS", "object_ids", "frame_file", "load_gt", "save_gt", "load_info",
-           "save_info", "load_models_info", "save_models_info", "load_split", "save_split"]
+           "save_info", "load_models_info", "save_models_info", "load_split", "save_split", "save_model_ply"]
 
 # LineMOD's 15 objects by id, named as FFB6D names them (its lm_obj_dict and keypoint files:
 # "cam", not "camera"); bowl (3) and cup (7) are in the raw set only, not in the 13 evaluated.
@@ -182,3 +187,46 @@ def load_split(path) -> list:
 def save_split(path, frames):
     """Write frame numbers as a train.txt / test.txt (four digits, one per line)."""
     write_atomic(Path(path), "".join(f"{frame:04d}\n" for frame in frames).encode())
+
+
+# =========================================================================== models/obj_NN.ply
+
+
+def save_model_ply(path, model) -> tuple:
+    """Write ``model`` (an `ObjectModel`, metres) as LineMOD's models are: ASCII PLY in
+    millimetres, one comment on the third line and ``element vertex N`` on the fourth (where
+    the loaders' ``ply_vtx`` reads the count), then per vertex ``x y z nx ny nz red green blue``
+    (area-weighted normals; vertex colours, a texture baked into them, grey 178 without
+    appearance) and the triangles.
+
+    Returns (vertices (V,3) float64 mm exactly as written, since each coordinate is the float32
+    that its decimal reads back as; notes on what was done)."""
+    path = Path(path)
+    parts = model.parts
+    vertices = (np.concatenate([p.vertices for p in parts]) * 1000.0).astype(np.float32)
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets)])
+    normals = vertex_normals(vertices.astype(np.float64), faces).astype(np.float32)
+    colours = np.concatenate([_part_colours(p) for p in parts])
+    notes = [f"{model.name}: texture baked into vertex colours in {path.name} (detail between vertices is lost)"] \
+        if model.textured else []
+    name = "".join(c if c.isascii() and c.isprintable() else "_" for c in model.name)
+    header = ["ply", "format ascii 1.0", f"comment kpgen {name}, millimetres", f"element vertex {len(vertices)}",
+              *(f"property float {n}" for n in ("x", "y", "z", "nx", "ny", "nz")),
+              *(f"property uchar {n}" for n in ("red", "green", "blue")),
+              f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    # nine significant digits read back as the same float32, whatever the reader
+    rows = [f"{x:.9g} {y:.9g} {z:.9g} {a:.9g} {b:.9g} {c:.9g} {r} {g} {bl}"
+            for (x, y, z), (a, b, c), (r, g, bl) in zip(vertices.tolist(), normals.tolist(), colours.tolist())]
+    rows += [f"3 {i} {j} {k}" for i, j, k in faces.tolist()]
+    write_atomic(path, ("\n".join(header + rows) + "\n").encode("ascii"))
+    return vertices.astype(np.float64), notes
+
+
+def _part_colours(part) -> np.ndarray:
+    """(V,3) uint8 vertex colours of one mesh part: its texture sampled, its colours, or grey."""
+    if part.textured:
+        return sample_texture(part.texture, part.uv)
+    if part.colors is not None:
+        return part.colors
+    return np.full((len(part.vertices), 3), UNCOLOURED_GREY, np.uint8)
