@@ -89,6 +89,27 @@ def export_linemod_command(dataset, out, split):
     _print_summary(export_linemod(dataset, out, split=split))
 
 
+@shards.command("export-ycbv")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--as", "layout", default="data", show_default=True, type=click.Choice(["data", "data_syn"]),
+              help="data/NNNN/XXXXXX-* (videos) or data_syn/XXXXXX-* (one flat folder).")
+@click.option("--video", default=None, type=click.IntRange(0, 9999),
+              help="Put every frame in this video, numbered 1, 2, ... (default: a video per scene: the recorded "
+                   "YCB-Video video or BOP scene, or the shard index of synthetic data).")
+@click.option("--vertmap", is_flag=True, help="Add vertmap (object coordinates per labelled pixel) to meta.mat.")
+@click.option("--split-instances", is_flag=True,
+              help="Write a frame with two instances of one class as several frames (default: refuse it, as "
+                   "label.png and meta.mat hold one instance per class).")
+def export_ycbv_command(dataset, out, layout, video, vertmap, split_instances):
+    """Write the dataset in YCB-Video's layout (data/ or data_syn/ frames, image_sets, classes.txt,
+    models/NAME/points.xyz, ycb_kps/) as the PoseCNN, PVN3D and FFB6D loaders read it."""
+    from kpgen.datasets.convert.to_ycbv import export_ycbv
+
+    _print_summary(export_ycbv(dataset, out, _renderer() if vertmap else None, layout=layout, video=video,
+                               vertmap=vertmap, split_instances=split_instances))
+
+
 @shards.command("from-bop")
 @click.argument("bop_dir", type=click.Path(path_type=Path))
 @click.option("--split", required=True, help="BOP split folder, e.g. test, train_pbr, train_real.")
