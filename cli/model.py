@@ -24,22 +24,30 @@ def model_info_command(preset, classes, keypoints):
     click.echo(describe(PRESETS[preset](**overrides)))
 
 
-def _print_config(ctx, _param, value):
-    if value and not ctx.resilient_parsing:
-        from kpgen.model.train.trainer import config_text
-
-        click.echo(config_text(), nl=False)
-        ctx.exit()
+def _data_and_weight(_ctx, _param, values) -> tuple:
+    """``--data DS[:WEIGHT]`` values as (folder, weight or None): the part after the last colon
+    is the weight when it is a number."""
+    parsed = []
+    for value in values:
+        folder, _, weight = value.rpartition(":")
+        try:
+            parsed.append((Path(folder), float(weight)) if folder else (Path(value), None))
+        except ValueError:
+            parsed.append((Path(value), None))
+    return tuple(parsed)
 
 
 @click.command("train")
-@click.option("--data", "data", multiple=True, required=True, type=click.Path(path_type=Path),
-              help="Training dataset folder; repeat for several.")
-@click.option("--val", required=True, type=click.Path(path_type=Path), help="Validation dataset folder.")
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Run folder.")
+@click.option("--data", "data", multiple=True, callback=_data_and_weight, metavar="DS[:WEIGHT]",
+              help="Training dataset folder; repeat for several. With weights (DS:0.8 --data REAL:0.2) each "
+                   "frame is drawn from a dataset in proportion to its weight, as FFB6D mixes synthetic and "
+                   "real frames; without, every sample once per epoch.")
+@click.option("--val", type=click.Path(path_type=Path), help="Validation dataset folder.  [required]")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), help="Run folder.  [required]")
 @click.option("--config", type=click.Path(path_type=Path), help="Training settings (TOML; see --print-config).")
-@click.option("--print-config", is_flag=True, is_eager=True, expose_value=False, callback=_print_config,
-              help="Print every training setting with its default, as a TOML file --config reads, and exit.")
+@click.option("--print-config", is_flag=True,
+              help="Print every training setting (with --config's values), as a TOML file --config reads, and "
+                   "the --data mixture, and exit.")
 @click.option("--resume", is_flag=True, help="Continue from OUT/last.pt exactly.")
 @click.option("--backbone-weights", type=click.Path(path_type=Path),
               help="A torchvision-format ResNet34 state dict (never downloaded).")
@@ -49,20 +57,26 @@ def _print_config(ctx, _param, value):
 @click.option("--max-minutes", type=click.FloatRange(min=0),
               help="Wall-clock budget in minutes: stop at the step boundary past it, validate and save last.pt "
                    "(the max_minutes setting; 0: none).")
-def train_command(data, val, out_dir, config, resume, backbone_weights, skip_bad, max_minutes):
+def train_command(data, val, out_dir, config, print_config, resume, backbone_weights, skip_bad, max_minutes):
     """Train FFB6D on shards; run under torchrun for several GPUs or machines.
 
     Ctrl-C or SIGTERM saves OUT/last.pt and stops; --resume continues from it."""
     from dataclasses import replace
 
     from kpgen.io import prepare_output_dir
-    from kpgen.model.train.trainer import read_train_config, skipped_note, train
+    from kpgen.model.train.trainer import config_text, mixture_text, read_train_config, skipped_note, train
 
     settings = read_train_config(config)
     if skip_bad:
         settings = replace(settings, skip_bad=True)
     if max_minutes is not None:
         settings = replace(settings, max_minutes=max_minutes)
+    if print_config:
+        click.echo(config_text(settings) + mixture_text(data), nl=False)
+        return
+    for name, value in (("--data", data), ("--val", val), ("--out", out_dir)):
+        if not value:
+            raise click.UsageError(f"Missing option '{name}'.")
     prepare_output_dir(out_dir)
     figures = train(list(data), val, out_dir, settings, resume=resume, backbone_weights=backbone_weights)
     if figures.get("skipped"):

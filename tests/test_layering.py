@@ -75,10 +75,15 @@ def upward_imports(source: str, module: str, is_package: bool = False) -> list:
             if name.startswith("kpgen") and layer(name) > mine]
 
 
+# the package's face: `kpgen.ShardDataset` and the like, imported on first use
+FACADE = {"kpgen"}
+
+
 def test_no_module_imports_from_a_layer_above_its_own():
     problems = []
     for module, path in modules().items():
-        problems += upward_imports(path.read_text(), module, path.name == "__init__.py")
+        if module not in FACADE:
+            problems += upward_imports(path.read_text(), module, path.name == "__init__.py")
     assert problems == []
 
 

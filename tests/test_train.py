@@ -1,11 +1,13 @@
 """`kpgen train` with the tiny network: the loss falls, resume is bit-exact, torchrun DDP works."""
 
 import hashlib
+import json
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -231,3 +233,46 @@ def test_a_checkpoint_from_before_the_resolution_setting_resumes(tiny_data, tmp_
         del ck["network"][key]
     save_checkpoint(tmp_path / "run" / "last.pt", **{k: v for k, v in ck.items() if k not in ("format", "version")})
     assert train([train_dir], val_dir, tmp_path / "run", quick(max_steps=2), resume=True, progress=False)["step"] == 2
+
+
+def test_a_mixture_draws_each_dataset_in_proportion_to_its_weight():
+    """Weights 0.8 / 0.2 over datasets of 300 and 20 samples: about 80 % of the 320 draws from
+    the first (binomial bound, 5 sigma), the second's 20 samples each drawn 3 or 4 times
+    (permutations, not independent draws); the same seed and epoch give the same order."""
+    from kpgen.model.train.trainer import Context, mixture_order
+
+    ctx = Context(rank=0, world=1)
+    order = mixture_order([300, 20], [0.8, 0.2], seed=4, epoch=2, ctx=ctx)
+    assert order == mixture_order([300, 20], [0.8, 0.2], seed=4, epoch=2, ctx=ctx)
+    assert order != mixture_order([300, 20], [0.8, 0.2], seed=4, epoch=3, ctx=ctx)
+    first = sum(i < 300 for i in order)
+    assert len(order) == 320 and abs(first - 256) < 5 * (320 * 0.8 * 0.2) ** 0.5
+    counts = np.bincount([i - 300 for i in order if i >= 300], minlength=20)
+    assert counts.min() >= (320 - first) // 20 and counts.max() <= -(-(320 - first) // 20)
+    halves = [mixture_order([300, 20], [0.8, 0.2], 4, 2, Context(rank, 2)) for rank in (0, 1)]
+    assert sorted(halves[0] + halves[1]) == sorted(order)  # two ranks deal the same draws
+
+
+def test_train_on_a_weighted_mixture_counts_the_frames_of_each(tiny_data, tmp_path):
+    from click.testing import CliRunner
+
+    from kpgen.cli.model import train_command
+    from kpgen.model.train.trainer import config_text
+
+    train_dir, val_dir = tiny_data
+    data = ["--data", f"{train_dir}:3", "--data", f"{val_dir}:1"]
+    shown = CliRunner().invoke(train_command, [*data, "--print-config"])
+    assert shown.exit_code == 0 and f"# {train_dir}: weight 3, 75.0 % of the frames" in shown.output
+    assert f"# {val_dir}: weight 1, 25.0 % of the frames" in shown.output
+    (tmp_path / "train.toml").write_text(config_text(quick(max_steps=3)))
+    result = CliRunner().invoke(train_command, [*data, "--val", str(val_dir), "--out", str(tmp_path / "run"),
+                                                "--config", str(tmp_path / "train.toml")])
+    assert result.exit_code == 0, result.output
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    frames = [r["frames"] for r in records if r["split"] == "train"]
+    assert len(frames) == 3 and set(frames[-1]) == {str(train_dir), str(val_dir)}
+    batch = quick().batch_size
+    assert [sum(f.values()) for f in frames] == [batch, 2 * batch, 3 * batch]
+    refused = CliRunner().invoke(train_command, ["--data", f"{train_dir}:0", "--val", str(val_dir), "--out",
+                                                 str(tmp_path / "zero")])
+    assert refused.exit_code != 0 and "must be a number > 0" in str(refused.exception or refused.output)

@@ -82,6 +82,15 @@ class FFB6DDataset(torch.utils.data.Dataset):
         self.timings = None  # set to a StageTimer to add up the seconds of each stage (see STAGES)
         self.on_error = "raise"
 
+    def sizes(self) -> list:
+        """The number of samples of each folder, in order."""
+        return np.diff(self._starts).tolist()
+
+    @property
+    def starts(self) -> np.ndarray:
+        """(F+1,) the index of each folder's first sample, then the total."""
+        return self._starts
+
     def set_epoch(self, epoch: int):
         self.epoch = int(epoch)
 

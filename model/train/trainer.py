@@ -85,6 +85,19 @@ def config_text(config: TrainConfig = TrainConfig()) -> str:
                                   for f in fields(config))
 
 
+def mixture_text(data) -> str:
+    """The training data of ``data`` (as `data_mixture` takes it) as TOML comment lines: each
+    folder with its weight and share of the frames drawn; "" for no data."""
+    if not data:
+        return ""
+    folders, weights = data_mixture(data)
+    if weights is None:
+        return "# data: every sample of " + ", ".join(map(str, folders)) + " once per epoch\n"
+    total = sum(weights)
+    return "# data mixture (--data DS:WEIGHT): each frame drawn from a dataset with probability weight / sum\n" + \
+        "".join(f"# {folder}: weight {w:g}, {100 * w / total:.1f} % of the frames\n" for folder, w in zip(folders, weights))
+
+
 def library_of(folders) -> list:
     """The object library (`ObjectRecord` objects) shared by ``folders``; `InputError` naming
     the first dataset whose library differs from the first one's."""
@@ -145,6 +158,41 @@ def epoch_order(count: int, seed: int, epoch: int, ctx: Context) -> list:
     return order[ctx.rank::ctx.world]
 
 
+def mixture_order(sizes: list, weights: list, seed: int, epoch: int, ctx: Context) -> list:
+    """This rank's sample indices for ``epoch`` of a mixture of datasets of ``sizes`` samples:
+    sum(sizes) draws, each from dataset d with probability weights[d] / sum(weights), the draws
+    of a dataset taking its samples in a permutation (repeated when it is drawn more often than
+    it has samples); all seeded by (seed, epoch); dealt to the ranks as `epoch_order`."""
+    generator = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    count = int(sum(sizes))
+    which = torch.multinomial(torch.tensor(weights, dtype=torch.float64), count, replacement=True,
+                              generator=generator).numpy()
+    starts, order = np.cumsum([0, *sizes]), np.zeros(count, dtype=np.int64)
+    for d, size in enumerate(sizes):
+        slots = np.flatnonzero(which == d)
+        rounds = [torch.randperm(size, generator=generator).numpy() for _ in range(-(-len(slots) // size))]
+        order[slots] = starts[d] + np.concatenate(rounds or [np.zeros(0, np.int64)])[: len(slots)]
+    order = order.tolist()
+    per_rank = math.ceil(count / ctx.world)
+    order += order[: per_rank * ctx.world - count]
+    return order[ctx.rank::ctx.world]
+
+
+def data_mixture(data) -> tuple:
+    """(folders, weights) of ``data``: folders, or (folder, weight) pairs (weight > 0); weights
+    None when no folder carries one (every sample once per epoch), else one per folder (1 where
+    not given)."""
+    pairs = [(Path(d[0]), None if d[1] is None else float(d[1])) if isinstance(d, (tuple, list)) else (Path(d), None)
+             for d in data]
+    for folder, weight in pairs:
+        if weight is not None and not (weight > 0 and math.isfinite(weight)):
+            raise InputError(f"the weight of a training dataset must be a number > 0, got {weight:g}", folder)
+    folders = [f for f, _ in pairs]
+    if all(w is None for _, w in pairs):
+        return folders, None
+    return folders, [1.0 if w is None else w for _, w in pairs]
+
+
 def to_device(batch, device):
     if isinstance(batch, torch.Tensor):
         return batch.to(device, non_blocking=True)
@@ -164,7 +212,8 @@ class NonFiniteLoss(KpgenError):
 
 def train(data, val, out_dir, config: TrainConfig = TrainConfig(), resume: bool = False,
           backbone_weights=None, progress: bool = True) -> dict:
-    """Train on the datasets ``data`` (folders), validate on ``val``; checkpoints in ``out_dir``.
+    """Train on the datasets ``data`` (folders, or (folder, weight) pairs: a mixture drawn in
+    proportion to the weights, `mixture_order`), validate on ``val``; checkpoints in ``out_dir``.
 
     Returns the last step's figures, under "model" this process's (unwrapped) network and
     under "skipped" the bad samples skipped (``config.skip_bad``): (shard path, index in the
@@ -188,6 +237,7 @@ class Trainer:
                  backbone_weights=None, progress: bool = True):
         self.ctx = start_context()
         self.config, self.out_dir, self.progress = config, Path(out_dir), progress
+        data, self.mix = data_mixture(data)
         self.records = library_of([*data, val])
         self.net_config = network_config(config, self.records)
         # what the checkpoints carry of the library: loads each mesh once, here, so a missing one fails now
@@ -201,7 +251,7 @@ class Trainer:
             mode="triangular", cycle_momentum=False)
         self.amp = config.amp and self.ctx.device.type == "cuda"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
-        self.state = {"step": 0, "epoch": 0, "best_val": math.inf}
+        self.state = {"step": 0, "epoch": 0, "best_val": math.inf, "frames": [0] * len(data)}
         if resume:
             self._restore(self.out_dir / "last.pt")
         if self.ctx.world > 1:
@@ -212,8 +262,14 @@ class Trainer:
         self.most_instances = self.train_set.most_instances() if self.ctx.main else {}
         self.skipped, self.figures, self.weights = {}, {}, config.loss_weights()
         self.val_figures, self.note = {}, None  # the last validation's losses; why the run stopped early
-        self.steps_per_epoch = math.ceil(len(epoch_order(len(self.train_set), 0, 0, self.ctx)) / config.batch_size)
+        self.steps_per_epoch = math.ceil(len(self._order(0)) / config.batch_size)
         self.total_steps = config.max_steps or config.epochs * self.steps_per_epoch
+
+    def _order(self, epoch: int) -> list:
+        """This rank's sample indices of ``epoch``: a permutation, or the mixture's draws."""
+        if self.mix is None:
+            return epoch_order(len(self.train_set), self.config.seed, epoch, self.ctx)
+        return mixture_order(self.train_set.sizes(), self.mix, self.config.seed, epoch, self.ctx)
 
     def _network(self, backbone_weights) -> FFB6D:
         model = FFB6D(self.net_config).to(self.ctx.device)
@@ -233,7 +289,7 @@ class Trainer:
         self.scheduler.load_state_dict(ck["scheduler"])
         self.scaler.load_state_dict(ck["scaler"])
         set_rng_state(ck["rng"])
-        self.state = {k: ck[k] for k in self.state}
+        self.state = {k: ck.get(k, default) for k, default in self.state.items()}  # frames: new in 2026-12
 
     def _datasets(self, data, val) -> tuple:
         """(training, validation) `FFB6DDataset`; bad samples come back as `BadItem` (see `_good`)."""
@@ -272,7 +328,7 @@ class Trainer:
         count moves on once the epoch is through before the last step."""
         epoch = self.state["epoch"]
         self.train_set.set_epoch(epoch)
-        order = epoch_order(len(self.train_set), self.config.seed, epoch, self.ctx)
+        order = self._order(epoch)
         done_in_epoch = self.state["step"] - epoch * self.steps_per_epoch
         self.model.train()
         for batch in _loader(self.train_set, order[done_in_epoch * self.config.batch_size:], self.config,
@@ -321,10 +377,19 @@ class Trainer:
             else:  # every sample of the batch was skipped: the step passes without an update
                 _step_scheduler_only(self.scheduler)
             self.state["step"] += 1
+            self._count_frames(batch)
             self.boundary_rng = rng_state()
             if self.figures:  # logged with its step, so metrics.jsonl matches what last.pt holds
+                frames = {str(f): n for f, n in zip(self.train_set.folders, self.state["frames"])}
                 self.log.write({"step": self.state["step"], "split": "train", "lr": self.scheduler.get_last_lr()[0],
-                                **self.figures})
+                                **self.figures, **({"frames": frames} if len(frames) > 1 else {})})
+
+    def _count_frames(self, batch: dict):
+        """Add the batch's samples to the count of frames drawn from each training folder."""
+        if batch:
+            which = np.searchsorted(self.train_set.starts, batch["index"].cpu().numpy(), side="right") - 1
+            for d in which.tolist():
+                self.state["frames"][d] += 1
 
     def _validate_and_save(self, final: bool = False):
         """Validate and save as the step count says; both when ``final`` or at the last step."""
