@@ -6,7 +6,7 @@ exported with ``kpgen shards export-bop``, the ground-truth poses disturbed (a r
 degrees and a translation of a few millimetres, seeded) and written as a BOP results CSV with a
 score per row, then ``kpgen eval --poses``. Beside it the same figures computed from the BOP
 folder alone (json, plyfile, numpy; no kpgen code): ADD and ADD-S of bop_toolkit's ``add`` and
-``adi`` by brute force over the exported PLY vertices (mm), estimates paired with instances
+``adi`` over the exported PLY vertices (mm), estimates paired with instances
 as bop_toolkit's ``match_poses`` pairs them (falling score, then lowest error, per error
 type), PoseCNN's VOCap AUC step by step, the exact area, ADD-S < 2 cm, ADD(-S)-0.1d with the
 diameters of models_info.json. Prints per figure the largest absolute difference over the
@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 from plyfile import PlyData
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,9 +64,10 @@ def ply_points(path: Path) -> np.ndarray:
 
 
 def nearest_mean(source: np.ndarray, target: np.ndarray) -> float:
-    """Mean over ``source`` of the distance to the nearest point of ``target`` (brute force)."""
-    return float(np.concatenate([np.sqrt(((target[None] - b[:, None]) ** 2).sum(2)).min(1)
-                                 for b in np.array_split(source, max(1, len(source) // 256))]).mean())
+    """Mean over ``source`` of the distance to the nearest point of ``target`` (exact; scipy's
+    k-d tree, since brute force over every pair of these meshes takes an hour on 2 cores; the
+    tests check ADD-S against brute force on smaller meshes)."""
+    return float(cKDTree(target).query(source)[0].mean())
 
 
 def errors_of(R_e, t_e, R_g, t_g, points) -> dict:

@@ -22,7 +22,8 @@ def _renderer():
 
 @click.group("shards")
 def shards():
-    """Tools for datasets of HDF5 shards (info, verify, show, stats, export-bop, from-bop, from-ycbv, from-linemod)."""
+    """Tools for datasets of HDF5 shards (info, verify, show, stats, from-bop, from-ycbv, from-linemod, export-bop,
+    export-ycbv, export-linemod)."""
 
 
 @shards.command("info")

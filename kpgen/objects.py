@@ -16,8 +16,6 @@ import numpy as np
 from kpgen.errors import InputError
 from kpgen.mesh import ObjectModel, load_model
 
-MODEL_POINTS = 10000  # most model vertices kept for ADD(-S) and outlines
-
 
 @dataclass(frozen=True, eq=False)
 class ObjectRecord:
@@ -71,11 +69,11 @@ class ObjectRecord:
         return _load(self.mesh, self.units, self.name, self.mesh_sha256)
 
     def model_points(self) -> np.ndarray:
-        """(P,3) model points: those carried, else at most `MODEL_POINTS` vertices of the mesh."""
+        """(P,3) model points: those carried, else every vertex of the mesh (ADD and ADD-S average
+        over the model's vertices, as bop_toolkit's do)."""
         if self.points is not None:
             return self.points
-        vertices = self.model().vertices
-        return vertices[:: max(1, len(vertices) // MODEL_POINTS)].astype(np.float64)
+        return self.model().vertices.astype(np.float64)
 
     def with_points(self) -> "ObjectRecord":
         """The record carrying its model points, so that it serves without the mesh file."""

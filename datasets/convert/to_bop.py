@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -10,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from kpgen.datasets.convert.export import abandon, load_models, object_entries, write_keypoint_record
 from kpgen.datasets.formats.bop import (bop_bbox, save_camera, save_models_info, save_scene_camera, save_scene_gt,
                                         save_scene_gt_info)
 from kpgen.datasets.formats.coco import instance_annotation, save_scene_gt_coco, scene_gt_coco
@@ -17,9 +17,9 @@ from kpgen.datasets.formats.ply import write_model_ply
 from kpgen.datasets.store.shards import Dataset, MANIFEST, frame_ids
 from kpgen.errors import InputError
 from kpgen.geometry import to_homogeneous
-from kpgen.io import os_reason, write_atomic, write_image
+from kpgen.io import write_image
 from kpgen.render.silhouette import rendered_silhouette
-from kpgen.signals import raise_pending_stop, signals_held, stop_signals_first
+from kpgen.signals import raise_pending_stop, stop_signals_first
 
 __all__ = ["export_bop"]
 
@@ -56,8 +56,8 @@ def export_bop(dataset_dir, bop_dir, renderer, split: str = "test", keypoint_fil
     if bop_dir.exists() and (not bop_dir.is_dir() or any(bop_dir.iterdir())):
         raise InputError("BOP output folder exists and is not empty; choose a new folder", bop_dir)
     manifest_path = Path(dataset_dir) / MANIFEST
-    entries = _object_entries(dataset, manifest_path)
-    models, notes = _load_models(entries, manifest_path)
+    entries = object_entries(dataset, manifest_path)
+    models, notes = load_models(entries, manifest_path, bop_names=True)
     tmp = bop_dir.parent / f".{bop_dir.name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -78,57 +78,10 @@ def export_bop(dataset_dir, bop_dir, renderer, split: str = "test", keypoint_fil
             bop_dir.rmdir()
         os.replace(tmp, bop_dir)
     except BaseException as error:
-        _abandon(error, tmp, bop_dir)
+        abandon(error, tmp, bop_dir)
         raise
     return {"bop_dir": str(bop_dir), "split": split, "scenes": len(scenes), "images": images,
             "instances": instances, "objects": sorted(models), "notes": notes}
-
-
-def _abandon(error: BaseException, tmp: Path, bop_dir: Path):
-    """Remove the export's temporary folder after ``error``; raise it as an `InputError`
-    naming the final path where it is a file or folder of the export not written."""
-    shutil.rmtree(tmp, ignore_errors=True)
-    raise_pending_stop()  # a stop signal that surfaced as another error: not the one to report
-    if isinstance(error, OSError):  # a folder not made, the rename refused
-        where = Path(error.filename) if error.filename else bop_dir
-        raise InputError(f"cannot write ({os_reason(error)}); nothing was exported",
-                         _final(where, tmp, bop_dir)) from None
-    if isinstance(error, InputError) and error.path and Path(error.path).is_relative_to(tmp):
-        # a file of the export not written
-        raise InputError(f"{error.problem}; nothing was exported", _final(Path(error.path), tmp, bop_dir)) \
-            from None
-
-
-def _final(path: Path, tmp: Path, bop_dir: Path) -> Path:
-    """Where ``path``, a file of the export's temporary folder, was to end up."""
-    return bop_dir / path.relative_to(tmp) if path.is_relative_to(tmp) else path
-
-
-def _object_entries(dataset: Dataset, manifest_path: Path) -> dict:
-    """{obj_id: manifest object entry}; `InputError` for an entry without an id."""
-    entries = {}
-    for entry in dataset.objects:
-        try:
-            entries[int(entry["id"])] = entry
-        except (KeyError, TypeError, ValueError):
-            raise InputError(f"object entry {entry!r} has no id", manifest_path) from None
-    return entries
-
-
-def _load_models(entries: dict, manifest_path: Path) -> tuple:
-    """({obj_id: ObjectModel} in id order, notes on meshes changed since the dataset was made)."""
-    with signals_held():  # imported when used (meshes), whole (see from_bop)
-        from kpgen.mesh import load_model
-
-    models, notes = {}, []
-    for obj_id, entry in sorted(entries.items()):
-        if "mesh" not in entry:
-            raise InputError(f"object {obj_id} has no mesh path", manifest_path)
-        model = load_model(entry["mesh"], units=entry.get("units", "auto"), name=f"obj_{obj_id:06d}")
-        if entry.get("mesh_sha256") not in (None, model.mesh_hash):
-            notes.append(f"object {obj_id}: mesh {entry['mesh']} changed since the dataset was made")
-        models[obj_id] = model
-    return models, notes
 
 
 def _export_models(models_dir: Path, final_dir: Path, models: dict, entries: dict, dataset_dir,
@@ -145,7 +98,7 @@ def _export_models(models_dir: Path, final_dir: Path, models: dict, entries: dic
         if entries[obj_id].get("symmetric"):
             info[obj_id]["kpgen_symmetric"] = True
         if keypoint_files and entries[obj_id].get("keypoints"):
-            _write_keypoints(models_dir, f"obj_{obj_id:06d}", ply, final_dir / ply.name, model, entries[obj_id],
+            write_keypoint_record(models_dir, f"obj_{obj_id:06d}", ply, final_dir / ply.name, model, entries[obj_id],
                              dataset_dir)
     save_models_info(models_dir / "models_info.json", info)
     return notes
@@ -222,23 +175,3 @@ def _export_image(scene_dir: Path, im_id: int, sample, models: dict, renderer) -
         if annotation is not None:
             annotations.append(annotation)
     return infos, annotations
-
-
-def _write_keypoints(folder: Path, name: str, ply: Path, final_ply: Path, model, entry: dict, dataset_dir):
-    """The library's keypoints next to the exported model ``ply`` (to be renamed ``final_ply``),
-    recognised by `existing_keypoints`."""
-    from kpgen.keypoints.files import FORMAT as KP_FORMAT, FORMAT_VERSION as KP_VERSION, points_text
-    from kpgen.mesh import hash_mesh_files
-
-    keypoints = np.asarray(entry["keypoints"], dtype=np.float64)
-    record = {
-        "format": KP_FORMAT, "format_version": KP_VERSION, "name": name,
-        "mesh": {"path": str(final_ply), "sha256": hash_mesh_files(ply), "units": "mm", "scale_to_m": 0.001,
-                 "diameter_m": model.diameter},
-        "method": "copied", "source": {"dataset": str(Path(dataset_dir).absolute()), "object": entry.get("name"),
-                                       "mesh": entry.get("mesh"), "mesh_sha256": entry.get("mesh_sha256")},
-        "keypoints": [{"xyz": p.tolist()} for p in keypoints],
-        "center": model.center.tolist(), "radius": model.radius, "corners": model.corners.tolist(),
-    }
-    write_atomic(folder / f"{name}_{len(keypoints)}_kps.txt", points_text(keypoints).encode())
-    write_atomic(folder / f"{name}_keypoints.json", (json.dumps(record, indent=1) + "\n").encode())

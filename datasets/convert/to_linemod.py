@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpgen.datasets.convert.to_bop import _abandon, _object_entries, _write_keypoints
+from kpgen.datasets.convert.export import abandon, load_models, object_entries, write_keypoint_record
 from kpgen.datasets.formats.linemod import (frame_file, save_gt, save_info, save_model_ply, save_models_info,
                                             save_split)
 from kpgen.datasets.store.shards import MANIFEST, Dataset, read_sample
@@ -76,7 +76,7 @@ def export_linemod(dataset_dir, out_dir, split: str = "train") -> dict:
     entries = _checked_entries(dataset, manifest_path)
     records = {record.id: record for record in dataset.records()}
     folders, left_out = _folder_frames(dataset, entries, manifest_path)
-    models, notes = _load_models(entries, manifest_path)
+    models, notes = load_models(entries, manifest_path)
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -89,7 +89,7 @@ def export_linemod(dataset_dir, out_dir, split: str = "train") -> dict:
             out_dir.rmdir()
         os.replace(tmp, out_dir)
     except BaseException as error:
-        _abandon(error, tmp, out_dir)
+        abandon(error, tmp, out_dir)
         raise
     for obj_id, count in left_out.items():
         which = "1 sample that shows it more than once is" if count == 1 else \
@@ -112,7 +112,7 @@ def export_linemod(dataset_dir, out_dir, split: str = "train") -> dict:
 def _checked_entries(dataset: Dataset, manifest_path: Path) -> dict:
     """{obj_id: manifest entry} in id order, each with an id of 1..99 and a name that names a
     file and no other object; `InputError` naming the manifest and the object otherwise."""
-    entries = dict(sorted(_object_entries(dataset, manifest_path).items()))
+    entries = dict(sorted(object_entries(dataset, manifest_path).items()))
     names = {}
     for obj_id, entry in entries.items():
         if not 1 <= obj_id <= MAX_FOLDER_ID:
@@ -152,23 +152,6 @@ def _folder_frames(dataset: Dataset, entries: dict, manifest_path: Path) -> tupl
     return folders, left_out
 
 
-def _load_models(entries: dict, manifest_path: Path) -> tuple:
-    """({obj_id: ObjectModel named as the library names it}, notes on meshes changed since the
-    dataset was made)."""
-    with signals_held():  # imported when used (meshes), whole (see from_bop)
-        from kpgen.mesh import load_model
-
-    models, notes = {}, []
-    for obj_id, entry in entries.items():
-        if "mesh" not in entry:
-            raise InputError(f"object {obj_id} has no mesh path", manifest_path)
-        model = load_model(entry["mesh"], units=entry.get("units", "auto"), name=entry["name"])
-        if entry.get("mesh_sha256") not in (None, model.mesh_hash):
-            notes.append(f"object {obj_id}: mesh {entry['mesh']} changed since the dataset was made")
-        models[obj_id] = model
-    return models, notes
-
-
 # =========================================================================== models and keypoints
 
 
@@ -197,7 +180,7 @@ def _export_models(tmp: Path, out_dir: Path, models: dict, entries: dict, record
         record, name = records[obj_id], entries[obj_id]["name"]
         write_atomic(keypoints_dir / f"{name}_{len(record.keypoints)}_kps.txt", points_text(record.keypoints).encode())
         write_atomic(keypoints_dir / f"{name}_corners.txt", points_text(record.corners).encode())
-        _write_keypoints(models_dir, ply.stem, ply, out_dir / "models" / ply.name, model, entries[obj_id],
+        write_keypoint_record(models_dir, ply.stem, ply, out_dir / "models" / ply.name, model, entries[obj_id],
                          dataset_dir)
     save_models_info(models_dir / "models_info.yml", info)
     return notes

@@ -47,18 +47,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from kpgen.datasets.convert.export import abandon, load_models, object_entries
 from kpgen.datasets.formats.ycbv import (DATA_SYN_SCENE, FrameId, YCBV_CLASSES, frame_file, save_box, save_classes,
                                          save_depth, save_image_set, save_label, save_meta, save_model, save_points)
 from kpgen.datasets.store.shards import Dataset, MANIFEST, frame_ids, read_sample
 from kpgen.errors import InputError
 from kpgen.geometry import backproject_pixels, project, to_homogeneous
-from kpgen.io import os_reason, write_atomic, write_image
-from kpgen.signals import raise_pending_stop, signals_held, stop_signals_first
+from kpgen.io import write_atomic, write_image
+from kpgen.signals import raise_pending_stop, stop_signals_first
 
 __all__ = ["export_ycbv", "class_table", "frame_names", "LAYOUTS", "MAX_CLASSES"]
 
 LAYOUTS = ("data", "data_syn")
 MAX_CLASSES = 255  # label.png is uint8, 0 the background
+POINTS_XYZ = 10000  # most mesh vertices written to models/NAME/points.xyz
 MAX_VIDEO, MAX_FRAME = 9999, 999999  # NNNN, XXXXXX
 
 
@@ -103,11 +105,11 @@ def export_ycbv(dataset_dir, out_dir, renderer=None, layout: str = "data", video
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise InputError("YCB-Video output folder exists and is not empty; choose a new folder", out_dir)
     manifest_path = Path(dataset_dir) / MANIFEST
-    entries = _object_entries(dataset, manifest_path)
+    entries = dict(sorted(object_entries(dataset, manifest_path).items()))
     classes, class_of = class_table(entries, manifest_path)
     frames, notes = _plan(dataset, frame_names(frame_ids(dataset), layout, video, manifest_path), class_of,
                           classes, split_instances, manifest_path)
-    models, model_notes = _load_models(entries, manifest_path)
+    models, model_notes = load_models(entries, manifest_path)
     notes += model_notes
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
     if tmp.exists():
@@ -128,7 +130,7 @@ def export_ycbv(dataset_dir, out_dir, renderer=None, layout: str = "data", video
             out_dir.rmdir()
         os.replace(tmp, out_dir)
     except BaseException as error:
-        _abandon(error, tmp, out_dir)
+        abandon(error, tmp, out_dir)
         raise
     return {"out_dir": str(out_dir), "layout": layout, "frames": len(frames),
             "videos": sorted({f.name.video for f in frames if f.name.video is not None}), "instances": instances,
@@ -136,11 +138,6 @@ def export_ycbv(dataset_dir, out_dir, renderer=None, layout: str = "data", video
 
 
 # =========================================================================== checks and names
-
-
-def _object_entries(dataset: Dataset, manifest_path: Path) -> dict:
-    """{obj_id: manifest object entry} in id order."""
-    return {int(entry["id"]): entry for entry in sorted(dataset.objects, key=lambda e: e["id"])}
 
 
 def _usable_name(name) -> bool:
@@ -239,29 +236,12 @@ def _plan(dataset: Dataset, names: list, class_of: dict, classes: list, split_in
     return frames, notes
 
 
-def _load_models(entries: dict, manifest_path: Path) -> tuple:
-    """({obj_id: ObjectModel}, notes on meshes changed since the dataset was made)."""
-    with signals_held():  # imported when used (meshes), whole
-        from kpgen.mesh import load_model
-
-    models, notes = {}, []
-    for obj_id, entry in entries.items():
-        if "mesh" not in entry:
-            raise InputError(f"object {obj_id} has no mesh path", manifest_path)
-        model = load_model(entry["mesh"], units=entry.get("units", "auto"), name=entry["name"])
-        if entry.get("mesh_sha256") not in (None, model.mesh_hash):
-            notes.append(f"object {obj_id}: mesh {entry['mesh']} changed since the dataset was made")
-        models[obj_id] = model
-    return models, notes
-
-
 # =========================================================================== writing
 
 
 def _write_objects(root: Path, entries: dict, models: dict, class_of: dict, classes: list) -> list:
     """classes.txt (twice), models/NAME/ and ycb_kps/; notes."""
     from kpgen.keypoints.files import points_text
-    from kpgen.objects import MODEL_POINTS
 
     for folder in (root / "image_sets", root / "models", root / "ycb_kps"):
         folder.mkdir()
@@ -273,7 +253,7 @@ def _write_objects(root: Path, entries: dict, models: dict, class_of: dict, clas
         folder = root / "models" / name
         folder.mkdir()
         vertices = model.vertices
-        save_points(folder / "points.xyz", vertices[:: max(1, len(vertices) // MODEL_POINTS)])
+        save_points(folder / "points.xyz", vertices[:: max(1, len(vertices) // POINTS_XYZ)])
         if not save_model(folder, model):
             source = Path(entry["mesh"])
             shutil.copyfile(source, folder / source.name)
@@ -334,16 +314,3 @@ def _box(model, pose4: np.ndarray, K: np.ndarray, width: int, height: int) -> li
     low, high = uv.min(axis=0), uv.max(axis=0)
     return [float(np.clip(low[0], 0, width)), float(np.clip(low[1], 0, height)),
             float(np.clip(high[0], 0, width)), float(np.clip(high[1], 0, height))]
-
-
-def _abandon(error: BaseException, tmp: Path, out_dir: Path):
-    """Remove the temporary folder after ``error``; raise it as an `InputError` naming the
-    final path where it is a file or folder of the export not written."""
-    shutil.rmtree(tmp, ignore_errors=True)
-    raise_pending_stop()  # a stop signal that surfaced as another error: not the one to report
-    final = lambda path: out_dir / path.relative_to(tmp) if path.is_relative_to(tmp) else path  # noqa: E731
-    if isinstance(error, OSError):
-        where = Path(error.filename) if error.filename else out_dir
-        raise InputError(f"cannot write ({os_reason(error)}); nothing was exported", final(where)) from None
-    if isinstance(error, InputError) and error.path and Path(error.path).is_relative_to(tmp):
-        raise InputError(f"{error.problem}; nothing was exported", final(Path(error.path))) from None
