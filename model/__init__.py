@@ -1,1 +1,2 @@
-"""The bundled FFB6D: its stage table, input pipeline, network, trainer, pose estimation and evaluation."""
+"""The bundled FFB6D: its stage table, input pipeline, network, trainer, pose estimation and
+evaluation."""

@@ -1,1 +1,2 @@
-"""Analysis of datasets and real frames: statistics, the sensor fit, fit-config and the keypoint check."""
+"""Analysis of datasets and real frames: statistics, the sensor fit, fit-config and the keypoint
+check."""

@@ -1,1 +1,2 @@
-"""Conversions between shards and other layouts: the shared import job, from-bop, from-ycbv, from-linemod, export-bop."""
+"""Conversions between shards and other layouts: the shared import job, from-bop, from-ycbv, from-
+linemod, export-bop."""

@@ -56,7 +56,8 @@ def load_models(entries: dict, manifest_path: Path, bop_names: bool = False) -> 
     for obj_id, entry in sorted(entries.items()):
         if "mesh" not in entry:
             raise InputError(f"object {obj_id} has no mesh path", manifest_path)
-        model = load_model(entry["mesh"], units=entry.get("units", "auto"), name=f"obj_{obj_id:06d}" if bop_names else entry["name"])
+        name = f"obj_{obj_id:06d}" if bop_names else entry["name"]
+        model = load_model(entry["mesh"], units=entry.get("units", "auto"), name=name)
         if entry.get("mesh_sha256") not in (None, model.mesh_hash):
             notes.append(f"object {obj_id}: mesh {entry['mesh']} changed since the dataset was made")
         models[obj_id] = model

@@ -1,1 +1,2 @@
-"""Synthetic scenes: settings, placement, physics, textures, presets, sensor depth, hole filling and the generate job."""
+"""Synthetic scenes: settings, placement, physics, textures, presets, sensor depth, hole filling
+and the generate job."""

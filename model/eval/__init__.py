@@ -1,1 +1,2 @@
-"""Evaluation as the papers report it: the metrics, BOP results CSV, plots and the papers' protocols."""
+"""Evaluation as the papers report it: the metrics, BOP results CSV, plots and the papers'
+protocols."""

@@ -1,1 +1,2 @@
-"""From network outputs to poses: instance clustering, keypoint voting, least-squares fitting, ICP, predict."""
+"""From network outputs to poses: instance clustering, keypoint voting, least-squares fitting, ICP,
+predict."""
