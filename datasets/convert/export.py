@@ -1,9 +1,11 @@
 """What the exports (`to_bop`, `to_ycbv`, `to_linemod`) share: the library entries and meshes of
-the dataset, the keypoint record next to an exported model, and cleaning up a failed export's
-temporary folder."""
+the dataset, the keypoint record next to an exported model, and the temporary folder an export
+is written in and renamed from (`staged_export`)."""
 
 import json
+import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +14,25 @@ from kpgen.datasets.store.shards import Dataset
 from kpgen.errors import InputError
 from kpgen.io import os_reason, write_atomic
 from kpgen.signals import raise_pending_stop, signals_held
+
+
+@contextmanager
+def staged_export(out_dir: Path):
+    """The temporary sibling folder of ``out_dir`` (absolute; empty or absent) to write an export
+    in: renamed ``out_dir`` when the block ends, removed when it fails (`abandon`)."""
+    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        tmp.mkdir(parents=True)
+        yield tmp
+        raise_pending_stop()
+        if out_dir.exists():
+            out_dir.rmdir()
+        os.replace(tmp, out_dir)
+    except BaseException as error:
+        abandon(error, tmp, out_dir)
+        raise
 
 
 def abandon(error: BaseException, tmp: Path, out_dir: Path):

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from kpgen.datasets.convert.export import abandon, load_models, object_entries, write_keypoint_record
+from kpgen.datasets.convert.export import load_models, object_entries, staged_export, write_keypoint_record
 from kpgen.datasets.formats.bop import (bop_bbox, save_camera, save_models_info, save_scene_camera, save_scene_gt,
                                         save_scene_gt_info)
 from kpgen.datasets.formats.coco import instance_annotation, save_scene_gt_coco, scene_gt_coco
@@ -58,11 +56,7 @@ def export_bop(dataset_dir, bop_dir, renderer, split: str = "test", keypoint_fil
     manifest_path = Path(dataset_dir) / MANIFEST
     entries = object_entries(dataset, manifest_path)
     models, notes = load_models(entries, manifest_path, bop_names=True)
-    tmp = bop_dir.parent / f".{bop_dir.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
-        tmp.mkdir(parents=True)
+    with staged_export(bop_dir) as tmp:
         notes += _export_models(tmp / "models", bop_dir / "models", models, entries, dataset_dir, keypoint_files)
         images = instances = 0
         camera = None
@@ -73,13 +67,6 @@ def export_bop(dataset_dir, bop_dir, renderer, split: str = "test", keypoint_fil
             images, instances, camera = images + scene_images, instances + scene_instances, camera or first
         if camera is not None:
             save_camera(tmp / "camera.json", *camera)
-        raise_pending_stop()
-        if bop_dir.exists():
-            bop_dir.rmdir()
-        os.replace(tmp, bop_dir)
-    except BaseException as error:
-        abandon(error, tmp, bop_dir)
-        raise
     return {"bop_dir": str(bop_dir), "split": split, "scenes": len(scenes), "images": images,
             "instances": instances, "objects": sorted(models), "notes": notes}
 

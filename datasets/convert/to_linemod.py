@@ -11,14 +11,12 @@ rule and the notes are in docs/datasets.md, "Export to LineMOD".
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from kpgen.datasets.convert.export import abandon, load_models, object_entries, write_keypoint_record
+from kpgen.datasets.convert.export import load_models, object_entries, staged_export, write_keypoint_record
 from kpgen.datasets.formats.linemod import (frame_file, save_gt, save_info, save_model_ply, save_models_info,
                                             save_split)
 from kpgen.datasets.store.shards import MANIFEST, Dataset, read_sample
@@ -77,20 +75,9 @@ def export_linemod(dataset_dir, out_dir, split: str = "train") -> dict:
     records = {record.id: record for record in dataset.records()}
     folders, left_out = _folder_frames(dataset, entries, manifest_path)
     models, notes = load_models(entries, manifest_path)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
-        tmp.mkdir(parents=True)
+    with staged_export(out_dir) as tmp:
         notes += _export_models(tmp, out_dir, models, entries, records, dataset_dir)
         notes += _export_frames(tmp / "data", dataset, folders, split)
-        raise_pending_stop()
-        if out_dir.exists():
-            out_dir.rmdir()
-        os.replace(tmp, out_dir)
-    except BaseException as error:
-        abandon(error, tmp, out_dir)
-        raise
     for obj_id, count in left_out.items():
         which = "1 sample that shows it more than once is" if count == 1 else \
             f"{count} samples that show it more than once are"

@@ -39,7 +39,6 @@ without any instance are left out with a note (meta.mat needs at least one objec
 
 from __future__ import annotations
 
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kpgen.datasets.convert.export import abandon, load_models, object_entries
+from kpgen.datasets.convert.export import load_models, object_entries, staged_export
 from kpgen.datasets.formats.ycbv import (DATA_SYN_SCENE, FrameId, YCBV_CLASSES, frame_file, save_box, save_classes,
                                          save_depth, save_image_set, save_label, save_meta, save_model, save_points)
 from kpgen.datasets.store.shards import Dataset, MANIFEST, frame_ids, read_sample
@@ -111,11 +110,7 @@ def export_ycbv(dataset_dir, out_dir, renderer=None, layout: str = "data", video
                           classes, split_instances, manifest_path)
     models, model_notes = load_models(entries, manifest_path)
     notes += model_notes
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
-        tmp.mkdir(parents=True)
+    with staged_export(out_dir) as tmp:
         notes += _write_objects(tmp, entries, models, class_of, classes)
         clipped = instances = 0
         for frame in frames:
@@ -125,13 +120,6 @@ def export_ycbv(dataset_dir, out_dir, renderer=None, layout: str = "data", video
         if clipped:
             notes.append(f"{clipped} depth pixels beyond 6.5535 m were clipped to 65535 (depth.png holds 0.1 mm)")
         save_image_set(tmp / "image_sets" / "train.txt", sorted((f.name for f in frames), key=FrameId.sort_key))
-        raise_pending_stop()
-        if out_dir.exists():
-            out_dir.rmdir()
-        os.replace(tmp, out_dir)
-    except BaseException as error:
-        abandon(error, tmp, out_dir)
-        raise
     return {"out_dir": str(out_dir), "layout": layout, "frames": len(frames),
             "videos": sorted({f.name.video for f in frames if f.name.video is not None}), "instances": instances,
             "classes": {class_of[obj_id]: entries[obj_id]["name"] for obj_id in sorted(entries)}, "notes": notes}

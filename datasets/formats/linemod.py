@@ -27,7 +27,7 @@ import numpy as np
 import yaml
 
 from kpgen.datasets.formats.bop import camera_matrix, check_depth_scale, gt_entry
-from kpgen.datasets.formats.ply import UNCOLOURED_GREY, sample_texture, vertex_normals
+from kpgen.datasets.formats.ply import part_colours, vertex_normals
 from kpgen.errors import InputError
 from kpgen.io import write_atomic
 
@@ -207,7 +207,7 @@ def save_model_ply(path, model) -> tuple:
     offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
     faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets)])
     normals = vertex_normals(vertices.astype(np.float64), faces).astype(np.float32)
-    colours = np.concatenate([_part_colours(p) for p in parts])
+    colours = np.concatenate([part_colours(p) for p in parts])
     notes = [f"{model.name}: texture baked into vertex colours in {path.name} (detail between vertices is lost)"] \
         if model.textured else []
     name = "".join(c if c.isascii() and c.isprintable() else "_" for c in model.name)
@@ -221,12 +221,3 @@ def save_model_ply(path, model) -> tuple:
     rows += [f"3 {i} {j} {k}" for i, j, k in faces.tolist()]
     write_atomic(path, ("\n".join(header + rows) + "\n").encode("ascii"))
     return vertices.astype(np.float64), notes
-
-
-def _part_colours(part) -> np.ndarray:
-    """(V,3) uint8 vertex colours of one mesh part: its texture sampled, its colours, or grey."""
-    if part.textured:
-        return sample_texture(part.texture, part.uv)
-    if part.colors is not None:
-        return part.colors
-    return np.full((len(part.vertices), 3), UNCOLOURED_GREY, np.uint8)

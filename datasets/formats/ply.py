@@ -41,7 +41,7 @@ def write_model_ply(path, model) -> list:
         uv = np.concatenate([p.uv for p in parts])
         extra = {"texture_u": ("<f4", uv[:, 0]), "texture_v": ("<f4", uv[:, 1])}
     elif model.textured or any(p.colors is not None for p in parts):
-        colours = np.concatenate([_part_colours(p) for p in parts])
+        colours = np.concatenate([part_colours(p) for p in parts])
         extra = {name: ("u1", colours[:, channel]) for channel, name in enumerate(("red", "green", "blue"))}
         if model.textured:
             notes.append(f"{model.name}: texture baked into vertex colours in {path.name} "
@@ -58,7 +58,7 @@ def _one_texture(parts) -> bool:
         p.texture is first or np.array_equal(p.texture, first) for p in parts)
 
 
-def _part_colours(part) -> np.ndarray:
+def part_colours(part) -> np.ndarray:
     """(V,3) uint8 vertex colours of one part: its texture sampled, its colours, or grey."""
     if part.textured:
         return sample_texture(part.texture, part.uv)
