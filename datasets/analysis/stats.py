@@ -6,7 +6,9 @@ synthetic table scenes, else estimated from the depth: `plane_elevation_deg`). E
 distribution gets a histogram on fixed bin edges (`BINS`) and quantiles; two datasets'
 distributions are compared with the Wasserstein-1 distance and the two-sample
 Kolmogorov-Smirnov statistic. The shards are streamed: per-instance arrays and per-frame
-scalars only, the depth image one sample at a time.
+scalars only, the depth image one sample at a time. The colour images' statistics (luma,
+saturation, gradient, noise, clipping, contact darkening) come from `appearance`, in a second
+pass that reads the RGB.
 """
 
 from dataclasses import dataclass, field
@@ -15,6 +17,7 @@ import cv2
 import numpy as np
 from scipy.stats import ks_2samp, wasserstein_distance
 
+from kpgen.datasets.analysis.appearance import DEFINITIONS, appearance_distances, appearance_stats
 from kpgen.datasets.store.shards import Dataset, IMAGE_FIELDS, mm_to_depth
 from kpgen.errors import InputError
 from kpgen.geometry import backproject_pixels
@@ -314,21 +317,24 @@ def histogram_sheet(names: list, stats: list) -> np.ndarray:
 
 def stats_report(folder, others=()) -> tuple:
     """(the JSON dict, the BGR picture) of the dataset ``folder`` compared with each of ``others``."""
-    found = scene_values(folder)
+    found, looks = scene_values(folder), appearance_stats(folder)
     mine = dataset_stats(found)
-    report = {"dataset": str(folder), **mine,
+    report = {"dataset": str(folder), **mine, "appearance": looks.summary(),
               "definitions": {"distance_m": "|t| of the object-to-camera pose (camera centre to object origin)",
                               "inplane_deg": "atan2(R[1,0], R[0,0]): gamma of R = Rz Ry Rx about the camera axes",
                               "box_px": "sqrt(w h) of bbox_visib, instances with visible pixels",
                               "hole_fraction": "share of depth == 0 pixels of the sensor depth per frame",
                               "visible_below_X": "share of instances with visib_fract < X",
-                              "histogram": "counts on the fixed edges; below/above count values outside"},
+                              "histogram": "counts on the fixed edges; below/above count values outside",
+                              "appearance": DEFINITIONS},
               "compared": []}
     names, all_stats = [str(folder)], [mine]
     for other in others:
-        theirs_values = scene_values(other)
+        theirs_values, their_looks = scene_values(other), appearance_stats(other)
         theirs = dataset_stats(theirs_values)
-        report["compared"].append({"dataset": str(other), **theirs, **compare(found, theirs_values)})
+        report["compared"].append({"dataset": str(other), **theirs, "appearance": their_looks.summary(),
+                                   **compare(found, theirs_values),
+                                   "appearance_distances": appearance_distances(looks, their_looks)})
         names.append(str(other))
         all_stats.append(theirs)
     return report, histogram_sheet(names, all_stats)
