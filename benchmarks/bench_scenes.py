@@ -1,13 +1,20 @@
-"""Benchmark of `kpgen scenes generate`: scenes per second, per stage, bytes, hole filling.
+"""Benchmark of `kpgen scenes generate`: scenes per second, per stage, per realism feature,
+bytes, hole filling.
 
 640x480 (YCB-Video's camera), 5 objects per scene drawn from five shared meshes (LM-O ape,
 can and duck, the YCB banana, fuze; the glTF duck has no real size), table placement, 0-3
-distractors.
+distractors. Two picture settings: the photographic defaults (shadows, ambient occlusion,
+GGX materials, procedural rooms, table materials, the camera model) and "plain", every one
+of them off (uniform ambient light, pattern tables, an ideal camera).
 
-1. Per stage, in this process: sampling, rendering, sensor model, hole filling (median
-   per scene over ``--scenes`` scenes) and writing (shard bytes over the same samples).
-2. The whole job with 1 and 2 workers (``kpgen.datasets.synth.generate``), scenes per second
-   measured after the workers are up, and the speed-up of 2 workers over 1.
+1. Per stage, in this process, for both: sampling, rendering, shadows, occlusion, shading,
+   camera, sensor model, hole filling (median per scene over ``--scenes`` scenes) and
+   writing (shard bytes over the same samples).
+2. Per feature: the median ms per scene with all features on and with that one feature off
+   (``--feature-scenes`` scenes each); the difference is what the feature costs.
+3. The whole job with 1 and 2 workers (``kpgen.datasets.synth.generate``), photographic and
+   plain, scenes per second measured after the workers are up, and the speed-up of 2
+   workers over 1.
 3. The same-process baseline: bare pyrender renders of comparable scenes (the five meshes
    over a plane, YCB-Video's camera, one light, new random poses and one colour + depth
    render per scene), scenes per second, median over repeats taken before and after each job
@@ -21,10 +28,11 @@ distractors.
    part of "sampling").
 5. IP-Basic hole filling per 640x480 frame, ffb6d (the default) and multiscale-scaled, on generated depth.
 
-Goals on a 2-core machine: at least 8 scenes/s with 2 workers; the whole job at least 0.5x
-the bare pyrender rate; multiscale hole filling at most 20 ms per frame.
+Goals on a 2-core machine: the whole job at least 1x the bare lit pyrender rate when plain
+and 0.75x when photographic (issue 23; issue 21 asked 0.5x); multiscale hole filling at most
+20 ms per frame.
 
-    python benchmarks/bench_scenes.py [--scenes 40] [--repeats 5]
+    python benchmarks/bench_scenes.py [--scenes 40] [--feature-scenes 12] [--repeats 5]
 """
 
 import argparse
@@ -47,8 +55,14 @@ MESHES = [
     ("fuze", ASSETS / "meshes/fuze/fuze.obj"),
 ]
 CONFIG = {"objects_per_scene": [5, 5], "distractors": [0, 3]}
+FEATURES = {  # each realism feature, and the settings that turn it off
+    "shadows": {"shadows": False}, "ambient_occlusion": {"ambient_occlusion": 0.0}, "specular": {"specular": False},
+    "environment": {"environments": "uniform"}, "table_materials": {"tables": "patterns"},
+    "camera": {"colour_camera": "ideal"},
+}
+PLAIN_CONFIG = dict(CONFIG, **{k: v for off in FEATURES.values() for k, v in off.items()})
 PHYSICS_CONFIG = dict(CONFIG, placement="physics")
-RATIO_GOAL = 0.5  # whole job over bare pyrender renders
+RATIO_GOALS = {"photographic": 0.75, "plain": 1.0}  # whole job over bare lit pyrender renders
 
 
 def write_library(folder: Path) -> Path:
@@ -187,9 +201,22 @@ def hole_filling(depth_mm: list) -> dict:
     return figures
 
 
+def feature_costs(library: Path, cache: Path, count: int) -> dict:
+    """Median ms per scene (all stages but writing) with every feature on, and with each one off."""
+    def total(config):
+        return round(sum(v for k, v in per_stage(library, cache, count, config)["ms_per_scene"].items()
+                         if k != "writing"), 1)
+
+    figures = {"all_on": total(CONFIG)}
+    for name, off in FEATURES.items():
+        figures[f"{name}_off"] = total(dict(CONFIG, **off))
+    return figures
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=40, help="scenes per measurement")
+    parser.add_argument("--feature-scenes", type=int, default=12, help="scenes per setting of the feature table")
     parser.add_argument("--repeats", type=int, default=5,
                         help="bare pyrender repeats: before and after each table job, the rest at the end (at least 4)")
     args = parser.parse_args()
@@ -200,7 +227,9 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         library, cache = write_library(tmp), tmp / "keypoints"
-        stages = per_stage(library, cache, args.scenes, CONFIG)
+        stages = {"photographic": per_stage(library, cache, args.scenes, CONFIG),
+                  "plain": per_stage(library, cache, args.scenes, PLAIN_CONFIG)}
+        features = feature_costs(library, cache, args.feature_scenes)
         bare = BareRenders()
         bare_rates = {False: [], True: []}  # flat? -> scenes per second of each repeat
 
@@ -210,40 +239,50 @@ def main():
 
         bare_repeat()
         rates = {}
-        for workers in (1, 2):
-            rates[workers] = whole_job(library, cache, workers, args.scenes, CONFIG)
-            bare_repeat()
+        for look, config in (("photographic", CONFIG), ("plain", PLAIN_CONFIG)):
+            for workers in (1, 2):
+                rates[look, workers] = whole_job(library, cache, workers, args.scenes, config)
+                bare_repeat()
         physics_ms = per_stage(library, cache, args.scenes, PHYSICS_CONFIG)["ms_per_scene"]["physics"]
         physics_rate = whole_job(library, cache, 1, args.scenes, PHYSICS_CONFIG)
-        for _ in range(max(args.repeats - 3, 1)):
+        for _ in range(max(args.repeats - 5, 1)):
             bare_repeat()
-    fill = hole_filling(stages.pop("depth_samples"))
+    fill = hole_filling(stages["photographic"].pop("depth_samples"))
+    stages["plain"].pop("depth_samples")
     bare_rate, flat_rate = (statistics.median(bare_rates[flat]) for flat in (False, True))
-    ratios = {w: rates[w] / bare_rate for w in (1, 2)}
-    print("ms per scene, per stage (median):")
-    for stage, ms in stages["ms_per_scene"].items():
-        print(f"  {stage:<13} {ms:7.1f}")
-    print(f"bytes per 1000 scenes: {stages['bytes_per_1000_scenes'] / 1e9:.2f} GB")
-    print(f"scenes per second: 1 worker {rates[1]:.2f}, 2 workers {rates[2]:.2f} (goal 8), "
-          f"speed-up {rates[2] / rates[1]:.2f}x")
+    ratios = {key: rate / bare_rate for key, rate in rates.items()}
+    print("ms per scene, per stage (median):        photographic   plain")
+    for stage in stages["photographic"]["ms_per_scene"]:
+        plain = stages["plain"]["ms_per_scene"].get(stage)
+        print(f"  {stage:<13} {stages['photographic']['ms_per_scene'][stage]:24.1f} "
+              f"{'' if plain is None else f'{plain:7.1f}'}")
+    print(f"ms per scene with each feature off ({args.feature_scenes} scenes each; all on: {features['all_on']}):")
+    for name in FEATURES:
+        off = features[f"{name}_off"]
+        print(f"  {name:<18} off {off:7.1f}   (the feature costs {features['all_on'] - off:6.1f})")
+    print(f"bytes per 1000 scenes: {stages['photographic']['bytes_per_1000_scenes'] / 1e9:.2f} GB")
+    for look in ("photographic", "plain"):
+        print(f"{look}: scenes per second 1 worker {rates[look, 1]:.2f}, 2 workers {rates[look, 2]:.2f} "
+              f"(speed-up {rates[look, 2] / rates[look, 1]:.2f}x); over bare lit pyrender "
+              f"{ratios[look, 1]:.2f}x and {ratios[look, 2]:.2f}x (goal {RATIO_GOALS[look]}x)")
     print(f"bare pyrender, same process: lit {bare_rate:.2f} scenes/s (median of "
           f"{', '.join(f'{r:.2f}' for r in bare_rates[False])}), unlit {flat_rate:.2f}")
-    print(f"whole job over bare pyrender (lit): 1 worker {ratios[1]:.2f}x, 2 workers {ratios[2]:.2f}x "
-          f"(goal {RATIO_GOAL}x); over unlit: 1 worker {rates[1] / flat_rate:.2f}x")
-    print(f"physics on, 1 worker: {physics_rate:.2f} scenes/s ({physics_rate / rates[1]:.2f}x the table's); "
-          f"settling {physics_ms:.1f} ms per scene")
+    print(f"physics on, 1 worker: {physics_rate:.2f} scenes/s ({physics_rate / rates['photographic', 1]:.2f}x the "
+          f"table's); settling {physics_ms:.1f} ms per scene")
     print(f"hole filling per frame: ffb6d {fill['ffb6d']} ms, multiscale-scaled {fill['multiscale-scaled']} ms "
           f"(goal 20)")
     print(f"load average (1 min): {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end")
-    print(json.dumps({"benchmark": "scenes", "scenes": args.scenes, **stages,
-                      "scenes_per_s_1_worker": round(rates[1], 2), "scenes_per_s_2_workers": round(rates[2], 2),
-                      "speedup_2_vs_1": round(rates[2] / rates[1], 2),
+    print(json.dumps({"benchmark": "scenes", "scenes": args.scenes,
+                      "ms_per_scene": {look: stages[look]["ms_per_scene"] for look in stages},
+                      "bytes_per_1000_scenes": stages["photographic"]["bytes_per_1000_scenes"],
+                      "feature_ms_per_scene": features,
+                      "scenes_per_s": {f"{look}_{w}_workers": round(r, 2) for (look, w), r in rates.items()},
+                      "ratio_vs_bare_lit": {f"{look}_{w}_workers": round(r, 2) for (look, w), r in ratios.items()},
+                      "ratio_goals": RATIO_GOALS,
+                      "speedup_2_vs_1": {look: round(rates[look, 2] / rates[look, 1], 2) for look in RATIO_GOALS},
                       "bare_pyrender_scenes_per_s": round(bare_rate, 2),
                       "bare_pyrender_repeats": [round(r, 2) for r in bare_rates[False]],
                       "bare_pyrender_flat_scenes_per_s": round(flat_rate, 2),
-                      "ratio_1_worker_vs_bare_flat": round(rates[1] / flat_rate, 2),
-                      "ratio_1_worker_vs_bare": round(ratios[1], 2), "ratio_2_workers_vs_bare": round(ratios[2], 2),
-                      "ratio_goal": RATIO_GOAL,
                       "physics_scenes_per_s_1_worker": round(physics_rate, 2),
                       "physics_ms_per_scene": round(physics_ms, 1),
                       "holefill_ms": fill,

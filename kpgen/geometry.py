@@ -182,3 +182,48 @@ def mask_extent(mask: np.ndarray):
     if len(rows) == 0:
         return None
     return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
+
+
+# The support plane of a depth map (`support_plane`).
+PLANE_POINTS = 4000  # back-projected pixels at most
+PLANE_TRIALS = 256  # RANSAC 3-point planes
+PLANE_TOLERANCE = 0.01  # inlier distance, share of the median depth (1 cm at 1 m)
+PLANE_MIN_SHARE = 0.3  # of the points on the plane for it to count
+PLANE_MIN_POINTS = 200
+
+
+def support_plane(depth: np.ndarray, K: np.ndarray, keep: np.ndarray, seed: int = 0):
+    """(unit normal (3,), point (3,)) of the dominant plane of the (H,W) depth (m, 0 = no
+    reading) at the (H,W) bool pixels ``keep``, camera frame, the normal towards the camera;
+    None when the plane is not clear.
+
+    At most PLANE_POINTS of the pixels are back-projected; a seeded RANSAC over PLANE_TRIALS
+    3-point planes keeps the one with the most points within PLANE_TOLERANCE of the median
+    depth, least squares (the smallest principal axis) refines it on those inliers twice. The
+    plane is clear when it holds PLANE_MIN_SHARE of at least PLANE_MIN_POINTS points.
+    """
+    rows, cols = np.nonzero(keep & (depth > 0))
+    if rows.size < PLANE_MIN_POINTS:
+        return None
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(rows.size, min(rows.size, PLANE_POINTS), replace=False)
+    points = backproject_pixels(depth, K, rows[pick], cols[pick])
+    tolerance = PLANE_TOLERANCE * float(np.median(points[:, 2]))
+    a, b, c = (points[rng.integers(0, len(points), PLANE_TRIALS)] for _ in range(3))
+    normals = np.cross(b - a, c - a)
+    lengths = np.linalg.norm(normals, axis=1)
+    normals, a = normals[lengths > 0] / lengths[lengths > 0, None], a[lengths > 0]
+    support = (np.abs(points @ normals.T - (a * normals).sum(axis=1)) < tolerance).sum(axis=0)
+    best = int(np.argmax(support))
+    normal, origin = normals[best], a[best]
+    for _ in range(2):
+        inliers = points[np.abs((points - origin) @ normal) < tolerance]
+        if len(inliers) < 3:
+            return None
+        origin = inliers.mean(axis=0)
+        normal = np.linalg.svd(inliers - origin, full_matrices=False)[2][-1]
+    share = np.mean(np.abs((points - origin) @ normal) < tolerance)
+    if share < PLANE_MIN_SHARE or len(inliers) < PLANE_MIN_POINTS:
+        return None
+    return (normal if normal @ origin < 0 else -normal), origin
+

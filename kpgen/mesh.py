@@ -4,11 +4,14 @@ Appearance is kept as it is in the file (vertex colours, or UV coordinates plus 
 image); per-face colours become vertex colours, a vertex being split where the faces that
 share it differ, so that each face shows exactly its colour. A material without a texture
 (or whose texture file is missing: noted) shows its diffuse colour (MTL ``Kd``, glTF
-``baseColorFactor``), and no colour when it states none. Material factors and transparency
-(`d`, `Tr` in MTL files) are ignored on purpose: objects always render opaque, showing their
-texture unchanged. STL and OFF carry no colour.
+``baseColorFactor``), and no colour when it states none. Transparency (`d`, `Tr` in MTL
+files) is ignored on purpose: objects always render opaque, showing their texture
+unchanged. How a part reflects is kept where the file says it (`MeshPart.material`): glTF's
+metallic and roughness factors; an MTL's Phong exponent ``Ns`` (when above 0, as converters
+write 0 for "unknown") and specular colour ``Ks``. STL and OFF carry no colour.
 """
 
+import dataclasses
 import hashlib
 import json
 import re
@@ -35,7 +38,9 @@ class MeshPart:
     """One piece of geometry with one kind of appearance, in metres, object frame.
 
     vertices (V,3) float64 m; faces (F,3) int64; colors (V,3) uint8 RGB or None;
-    uv (V,2) float64 (OBJ convention, v up) or None; texture (H,W,3) uint8 RGB or None.
+    uv (V,2) float64 (OBJ convention, v up) or None; texture (H,W,3) uint8 RGB or None;
+    material (roughness, metalness, specular), each in [0,1], as the file states it, or None
+    (specular scales the 4 % reflectance of plastics: 0.5 is 4 %).
     """
 
     vertices: np.ndarray
@@ -43,6 +48,7 @@ class MeshPart:
     colors: np.ndarray | None = None
     uv: np.ndarray | None = None
     texture: np.ndarray | None = None
+    material: tuple | None = None
 
     @property
     def textured(self) -> bool:
@@ -105,6 +111,14 @@ class ObjectModel:
     @property
     def textured(self) -> bool:
         return any(p.textured for p in self.parts)
+
+    @property
+    def material(self):
+        """(roughness, metalness, specular) of the largest part whose file states one, or None."""
+        stated = [p for p in self.parts if p.material is not None]
+        if not stated:
+            return None
+        return max(stated, key=lambda p: triangle_areas(p.vertices, p.faces).sum()).material
 
     @cached_property
     def has_appearance(self) -> bool:
@@ -207,7 +221,7 @@ def _build_model(raw_parts, path: Path, units: str, name: str, mesh_hash: str, l
         raise InputError("degenerate mesh: its faces have no area (collinear or repeated vertices)", path)
     raw_diameter = exact_diameter(raw_vertices)
     scale, units, notes = _choose_scale(path, raw_diameter, units)
-    parts = tuple(MeshPart(p.vertices * scale, p.faces, p.colors, p.uv, p.texture) for p in raw_parts)
+    parts = tuple(dataclasses.replace(p, vertices=p.vertices * scale) for p in raw_parts)
     return ObjectModel(name=name, path=path, units=units, scale=scale, parts=parts,
                        mesh_hash=mesh_hash, diameter=raw_diameter * scale, notes=(*load_notes, *notes))
 
@@ -256,7 +270,8 @@ def _read_parts(path: Path):
     for mesh, transform in _scene_meshes(path):
         material = materials.get(getattr(getattr(mesh.visual, "material", None), "name", None))
         part = (_part_from_trimesh(mesh, transform) if material is None else
-                _part_from_trimesh(mesh, transform, material.diffuse, _texture_trimesh_missed(mesh, material, path)))
+                _part_from_trimesh(mesh, transform, material.diffuse, _texture_trimesh_missed(mesh, material, path),
+                                   material.surface()))
         if material is not None and material.colour_map and not part.textured:
             notes.append(_unshown_texture_note(path.parent / material.colour_map, material))
         parts.append(part)
@@ -298,25 +313,41 @@ def _placed_geometry(mesh: trimesh.Trimesh, transform=None):
     return vertices, faces
 
 
-def _part_from_trimesh(mesh: trimesh.Trimesh, transform=None, diffuse=None, texture=None) -> MeshPart:
+def _part_from_trimesh(mesh: trimesh.Trimesh, transform=None, diffuse=None, texture=None,
+                       material=None) -> MeshPart:
     """``mesh`` as a `MeshPart` (``transform`` (4,4) applied). ``texture`` (H,W,3) uint8 stands
     in for a material image trimesh did not load; a part whose material shows no texture takes
-    the colour ``diffuse`` (3,) uint8, else its glTF base colour, if any."""
+    the colour ``diffuse`` (3,) uint8, else its glTF base colour, if any. ``material`` is the
+    part's stated (roughness, metalness, specular), else its glTF material's, if any."""
     vertices, faces = _placed_geometry(mesh, transform)
     visual = mesh.visual
+    material = material or _pbr_surface(getattr(visual, "material", None))
     if visual.kind == "texture":
         image = _material_image(visual.material)
         image = texture if image is None else image
         if image is not None and visual.uv is not None and len(visual.uv) == len(vertices):
-            return MeshPart(vertices, faces, uv=np.asarray(visual.uv, dtype=np.float64), texture=image)
+            return MeshPart(vertices, faces, uv=np.asarray(visual.uv, dtype=np.float64), texture=image,
+                            material=material)
     if visual.kind == "vertex":
-        return MeshPart(vertices, faces, colors=np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8))
+        return MeshPart(vertices, faces, colors=np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8),
+                        material=material)
     if visual.kind == "face":
-        return _face_coloured_part(vertices, faces, np.asarray(visual.face_colors)[:, :3].astype(np.uint8))
+        part = _face_coloured_part(vertices, faces, np.asarray(visual.face_colors)[:, :3].astype(np.uint8))
+        return dataclasses.replace(part, material=material)
     if diffuse is None:
         diffuse = _base_colour(getattr(visual, "material", None))
     colors = None if diffuse is None else np.tile(np.asarray(diffuse, dtype=np.uint8), (len(vertices), 1))
-    return MeshPart(vertices, faces, colors=colors)
+    return MeshPart(vertices, faces, colors=colors, material=material)
+
+
+def _pbr_surface(material):
+    """A glTF material's (roughness, metalness, 0.5) when it states either factor (the other
+    then takes glTF's default, 1), else None."""
+    metal, rough = getattr(material, "metallicFactor", None), getattr(material, "roughnessFactor", None)
+    if metal is None and rough is None:
+        return None
+    return (float(np.clip(1.0 if rough is None else rough, 0, 1)), float(np.clip(1.0 if metal is None else metal, 0, 1)),
+            0.5)
 
 
 def _face_coloured_part(vertices: np.ndarray, faces: np.ndarray, face_colours: np.ndarray) -> MeshPart:
@@ -422,6 +453,18 @@ class _MtlMaterial:
     diffuse: np.ndarray | None = None
     colour_map: str | None = None
     maps: list = field(default_factory=list)
+    shininess: float | None = None
+    specular: np.ndarray | None = None
+
+    def surface(self):
+        """(roughness, 0, specular) from the Phong exponent ``Ns`` and colour ``Ks`` (GGX
+        alpha = sqrt(2 / (Ns + 2)), roughness = sqrt(alpha); specular = 2 x mean Ks, so Ks
+        0.25 gives plastic's 4 %), or None when ``Ns`` is absent or 0 (converters' "unknown")."""
+        if not self.shininess:
+            return None
+        roughness = (2.0 / (self.shininess + 2.0)) ** 0.25
+        ks = 0.0 if self.specular is None else float(np.mean(self.specular)) / 255.0
+        return (float(roughness), 0.0, float(min(1.0, 2.0 * ks)))
 
 
 _MAP_KEYS = ("bump", "disp", "decal", "refl")
@@ -453,6 +496,10 @@ def _read_mtl(path: Path) -> dict:
             continue
         elif key == "kd":
             current.diffuse = _mtl_colour(rest)
+        elif key == "ks":
+            current.specular = _mtl_colour(rest)
+        elif key == "ns" and _is_number(rest.split()[0]):
+            current.shininess = max(0.0, float(rest.split()[0]))
         elif key.startswith("map_") or key in _MAP_KEYS:
             current.maps.append(_map_file_name(rest))
             if key == "map_kd":

@@ -21,7 +21,8 @@ import numpy as np
 from kpgen.errors import SetupError
 from kpgen.geometry import CV_TO_GL, transform
 from kpgen.mesh import vertex_normals
-from kpgen.render.shading import shade
+from kpgen.render.environment import linear_to_srgb
+from kpgen.render.shading import Ambient, shade, surfels
 
 GL_PLATFORMS = ("egl", "osmesa")
 GL_PACKAGES = {
@@ -41,17 +42,25 @@ class RenderResult:
 
 
 @dataclass(frozen=True)
-class Light:
-    """A light in the camera frame (OpenCV axes).
+class Projection:
+    """A camera for `Renderer.render_depth_view`, OpenCV axes: a pixel of a point (x, y, z) is
+    (fx x / z + cx, fy y / z + cy), or (fx x + cx, fy y + cy) when ``orthographic`` (fx, fy
+    then pixels per metre and cx, cy the image centre); depth is z, within [znear, zfar] m."""
 
-    kind "directional" shines along ``vector`` (a direction); "point" sits at ``vector``
-    (metres). colour RGB in [0,1]; intensity 1 lights a surface facing it to its full albedo.
-    """
+    orthographic: bool
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    znear: float
+    zfar: float
 
-    kind: str
-    vector: tuple
-    color: tuple = (1.0, 1.0, 1.0)
-    intensity: float = 0.7
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """(2,N) float32 pixel coordinates (u, v) of (3,N) points in this camera's frame."""
+        x, y, z = points
+        if not self.orthographic:
+            x, y = x / np.maximum(z, 1e-9), y / np.maximum(z, 1e-9)
+        return np.stack([self.fx * x + self.cx, self.fy * y + self.cy]).astype(np.float32)
 
 
 def _import_pyrender(gl: str):
@@ -103,6 +112,7 @@ def _pyrender_offscreen() -> types.SimpleNamespace:
         Scene=pyrender.scene.Scene, Node=pyrender.node.Node, Mesh=pyrender.mesh.Mesh,
         Primitive=pyrender.primitive.Primitive, MetallicRoughnessMaterial=pyrender.material.MetallicRoughnessMaterial,
         Texture=pyrender.texture.Texture, IntrinsicsCamera=pyrender.camera.IntrinsicsCamera,
+        OrthographicCamera=pyrender.camera.OrthographicCamera,
         OffscreenRenderer=pyrender.offscreen.OffscreenRenderer, RenderFlags=pyrender.constants.RenderFlags)
 
 
@@ -156,14 +166,16 @@ class Renderer:
         """Render ``instances``, a list of ``(ObjectModel, pose)`` with 4x4 object-to-camera poses.
 
         Unlit (default) shows textures and vertex colours exactly as they are; lit shades
-        them with ``lights`` (a list of `Light`) plus ``ambient`` white light (diffuse, see
-        `kpgen.render.shading`). ``background`` is an RGB uint8 triple.
+        them with ``lights`` (a list of `kpgen.render.shading.Light`) plus ``ambient`` uniform
+        white light (`kpgen.render.shading.shade` with its default material, no shadows).
+        ``background`` is an RGB uint8 triple.
         """
         nodes = self._prepare(instances, K, width, height)
         rgb, _ = self._colour_pass(background)
         instance, depth = self._segmentation_pass(nodes)
         if lit:
-            rgb = shade(rgb, depth, K, lights, ambient)
+            radiance = shade(rgb, surfels(depth, K), lights, Ambient(ambient))
+            rgb = np.where((depth > 0)[..., None], linear_to_srgb(radiance), rgb)
         return RenderResult(rgb, depth, instance)
 
     def render_colour(self, instances, K: np.ndarray, width: int, height: int, background=(0, 0, 0)):
@@ -172,6 +184,34 @@ class Renderer:
         of a pixel, good enough for a mask that is eroded anyway, and a third cheaper."""
         self._prepare(instances, K, width, height)
         return self._colour_pass(background)
+
+    def render_depth_view(self, instances, view: np.ndarray, projection: Projection, width: int, height: int):
+        """(H,W) float32 depth (m, 0 = nothing) of ``instances`` seen from another camera:
+        ``view`` (4,4) maps this scene's camera frame into that camera's (OpenCV axes). For
+        shadow maps; the scene's own camera is left as it was."""
+        self._ensure_context(width, height)
+        self._place_instances(instances)
+        pyrender = self._pyrender
+        if projection.orthographic:
+            camera = pyrender.OrthographicCamera(xmag=width / (2 * projection.fx), ymag=height / (2 * projection.fy),
+                                                 znear=projection.znear, zfar=projection.zfar)
+        else:
+            camera = pyrender.IntrinsicsCamera(fx=projection.fx, fy=projection.fy, cx=projection.cx + 0.5,
+                                               cy=projection.cy + 0.5, znear=projection.znear, zfar=projection.zfar)
+        node = self._scene.add(camera, pose=CV_TO_GL @ np.linalg.inv(view) @ CV_TO_GL)
+        main = self._scene.main_camera_node
+        self._scene.main_camera_node = node
+        try:
+            depth = self._offscreen.render(self._scene, flags=pyrender.RenderFlags.DEPTH_ONLY
+                                           | pyrender.RenderFlags.SKIP_CULL_FACES)
+        finally:
+            self._scene.remove_node(node)
+            if main is not None:
+                self._scene.main_camera_node = main
+        depth = depth.astype(np.float32)
+        if projection.orthographic:
+            depth = _orthographic_depth(depth, projection.znear, projection.zfar)
+        return depth
 
     def render_masks(self, instances, K: np.ndarray, width: int, height: int):
         """Only the exact pass: ``(instance (H,W) uint8, depth (H,W) float32 m)`` as in `render`."""
@@ -300,3 +340,12 @@ def _depth_range(instances):
         z = transform(np.asarray(pose, dtype=float), model.center[None])[0, 2]
         near, far = min(near, z - model.radius), max(far, z + model.radius)
     return max(0.5 * near, 1e-3), max(2.0 * far, 0.1)
+
+
+def _orthographic_depth(depth: np.ndarray, znear: float, zfar: float) -> np.ndarray:
+    """Undo pyrender's perspective linearisation, which it applies to orthographic cameras too:
+    (H,W) float32 true depth (m) of its (H,W) output, 0 kept."""
+    n, f = np.float32(znear), np.float32(zfar)
+    present = depth > 0
+    ndc = (f + n - 2 * n * f / np.where(present, depth, 1)) / (f - n)
+    return np.where(present, (f + n + ndc * (f - n)) / 2, 0).astype(np.float32)

@@ -12,7 +12,7 @@ from conftest import LMO, asset
 from kpgen.geometry import intrinsics, pixel_rays, square_intrinsics, to_homogeneous
 from kpgen.keypoints.lift import SurfaceCaster
 from kpgen.mesh import load_model
-from kpgen.render.renderer import Light
+from kpgen.render.shading import Light
 from meshes import box_model
 
 K = intrinsics(500.0, 500.0, 159.5, 119.5)

@@ -13,6 +13,7 @@ from kpgen.datasets.analysis.sensor_fit import (MAX_EDGE_PX, edge_distance, edge
                                                 frame_stats, hole_areas, noise_table, sensor_stats)
 from kpgen.datasets.convert.from_bop import from_bop
 from kpgen.datasets.convert.from_ycbv import from_ycbv
+from kpgen.datasets.synth.camera import camera_from_toml
 from kpgen.datasets.synth.sensor import SensorModel, apply_sensor, sensor_from_toml
 from kpgen.errors import InputError
 
@@ -136,6 +137,8 @@ def test_cli_fit_writes_a_loadable_sensor_file(real, tmp_path):
     assert result.exit_code == 0, result.output
     model = sensor_from_toml(out)
     assert model.kind == "custom" and 0.0005 < model.sigma_base_m < 0.004
+    camera = camera_from_toml(out)  # the same file holds the colour camera fitted to the RGB frames
+    assert camera.kind == "custom" and camera.noise_a > 0 and "colour camera" in result.output
     assert dataclasses.replace(model) == model
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensor]\nnoise = 1\n")

@@ -20,7 +20,7 @@ from scipy.stats import ks_2samp, wasserstein_distance
 from kpgen.datasets.analysis.appearance import DEFINITIONS, appearance_distances, appearance_stats
 from kpgen.datasets.store.shards import Dataset, IMAGE_FIELDS, mm_to_depth
 from kpgen.errors import InputError
-from kpgen.geometry import backproject_pixels
+from kpgen.geometry import support_plane
 
 # Fixed bin edges of each distribution (values outside them are counted as "below"/"above").
 BINS = {
@@ -37,12 +37,6 @@ UNITS = {"visib_fract": "", "instances_per_frame": "", "distance_m": "m", "inpla
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 VISIBLE_BELOW = (0.9, 0.5, 0.2)
 POSE_MATCH_M = 1e-5  # replayed and stored poses agree to float32 rounding
-# The support plane estimated from the depth (`plane_elevation_deg`).
-PLANE_POINTS = 4000  # back-projected pixels at most
-PLANE_TRIALS = 256  # RANSAC 3-point planes
-PLANE_TOLERANCE = 0.01  # inlier distance, share of the median depth (1 cm at 1 m)
-PLANE_MIN_SHARE = 0.3  # of the points on the plane for it to count
-PLANE_MIN_POINTS = 200
 
 
 def distance_m(pose: np.ndarray) -> np.ndarray:
@@ -84,38 +78,12 @@ def elevation_deg(camera_from_world: np.ndarray) -> float:
 def plane_elevation_deg(depth_m: np.ndarray, K: np.ndarray, keep: np.ndarray, seed: int = 0) -> float | None:
     """Elevation (degrees, 90 = looking straight down) of the camera over the dominant plane of
     the (H,W) float depth (m, 0 = no reading) at the (H,W) bool pixels ``keep`` (those of no
-    instance), with intrinsics K (3,3); None when the plane is not clear.
-
-    At most PLANE_POINTS of the pixels are back-projected; a seeded RANSAC over PLANE_TRIALS
-    3-point planes keeps the one with the most points within PLANE_TOLERANCE of the median
-    depth, least squares (the smallest principal axis) refines it on those inliers twice. The
-    plane is clear when it holds PLANE_MIN_SHARE of at least PLANE_MIN_POINTS points. The
-    elevation is the angle between the optical axis and the plane: arcsin |n_z|.
+    instance), with intrinsics K (3,3); None when the plane is not clear
+    (`kpgen.geometry.support_plane`). The elevation is the angle between the optical axis and
+    the plane: arcsin |n_z|.
     """
-    rows, cols = np.nonzero(keep & (depth_m > 0))
-    if rows.size < PLANE_MIN_POINTS:
-        return None
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(rows.size, min(rows.size, PLANE_POINTS), replace=False)
-    points = backproject_pixels(depth_m, K, rows[pick], cols[pick])
-    tolerance = PLANE_TOLERANCE * float(np.median(points[:, 2]))
-    a, b, c = (points[rng.integers(0, len(points), PLANE_TRIALS)] for _ in range(3))
-    normals = np.cross(b - a, c - a)
-    lengths = np.linalg.norm(normals, axis=1)
-    normals, a = normals[lengths > 0] / lengths[lengths > 0, None], a[lengths > 0]
-    support = (np.abs(points @ normals.T - (a * normals).sum(axis=1)) < tolerance).sum(axis=0)
-    best = int(np.argmax(support))
-    normal, origin = normals[best], a[best]
-    for _ in range(2):
-        inliers = points[np.abs((points - origin) @ normal) < tolerance]
-        if len(inliers) < 3:
-            return None
-        origin = inliers.mean(axis=0)
-        normal = np.linalg.svd(inliers - origin, full_matrices=False)[2][-1]
-    share = np.mean(np.abs((points - origin) @ normal) < tolerance)
-    if share < PLANE_MIN_SHARE or len(inliers) < PLANE_MIN_POINTS:
-        return None
-    return float(np.degrees(np.arcsin(min(1.0, abs(normal[2])))))
+    plane = support_plane(depth_m, K, keep, seed)
+    return None if plane is None else float(np.degrees(np.arcsin(min(1.0, abs(plane[0][2])))))
 
 
 def sample_plane_elevation(sample, seed: int) -> float | None:

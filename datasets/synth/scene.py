@@ -12,23 +12,27 @@ from pathlib import Path
 import cv2
 import numpy as np
 import trimesh
+from PIL import Image
 
 from kpgen.datasets.store.shards import Sample, depth_to_mm
 from kpgen.datasets.synth.holefill import fill_depth
 from kpgen.datasets.synth.placement import floating_layout, physics_layout, table_layout
 from kpgen.datasets.synth.sensor import apply_sensor
-from kpgen.datasets.synth.settings import SceneSettings, sensor_model
-from kpgen.datasets.synth.textures import procedural_image
+from kpgen.datasets.synth.settings import ENVIRONMENTS, SceneSettings, sensor_model
+from kpgen.datasets.synth.photo import photograph, sample_look
+from kpgen.datasets.synth.rooms import random_room, room_environment
+from kpgen.datasets.synth.textures import MATERIALS, procedural_image
 from kpgen.errors import InputError
 from kpgen.geometry import convex_outline, mask_extent
 from kpgen.io import IMAGE_SUFFIXES
 from kpgen.mesh import model_from_trimesh
-from kpgen.render.renderer import Light
+from kpgen.render.environment import load_environments
 from kpgen.render.silhouette import silhouettes
 from kpgen.timing import StageTimer
 
 TABLE_SIZE_M = 2.4
 DISTRACTORS = 32  # the pool of distractor shapes per dataset: enough that its sizes average out
+ROOMS = 16  # the pool of procedural rooms per dataset
 
 
 # -- what is shared by all samples of a dataset -------------------------------------------
@@ -36,18 +40,35 @@ DISTRACTORS = 32  # the pool of distractor shapes per dataset: enough that its s
 
 @dataclass
 class SceneAssets:
-    """Models and everything derived from them once per process: stable poses and
-    distractors (made on first use), table tops and background images (the user's, or a
-    pool of procedural ones). ``objects`` maps object id to `ObjectModel`."""
+    """Models and everything derived from them once per process: stable poses, distractors
+    and surroundings (made on first use), table tops and background images (the user's, or
+    a pool of procedural ones). ``objects`` maps object id to `ObjectModel`; ``environments``
+    the user's `Environment`s (empty: procedural rooms, or none under "uniform")."""
 
     objects: dict
     seed: int
     tables: list
     backgrounds: list
+    environments: list
+    rooms: bool
     distractors: dict = field(default_factory=dict)
     stable: dict = field(default_factory=dict)
     hulls: dict = field(default_factory=dict)
     footprints: dict = field(default_factory=dict)
+    made_rooms: dict = field(default_factory=dict)
+
+    def surroundings_count(self) -> int:
+        """How many surroundings a scene draws from (0: plain ambient light)."""
+        return ROOMS if self.rooms else len(self.environments)
+
+    def surroundings(self, index: int) -> tuple:
+        """(`Environment`, `Room` or None) number ``index``; a room is made from the seed on first use."""
+        if not self.rooms:
+            return self.environments[index], None
+        if index not in self.made_rooms:
+            room = random_room(np.random.default_rng([self.seed, 3, index]))
+            self.made_rooms[index] = (room_environment(room), room)
+        return self.made_rooms[index]
 
     def distractor(self, index: int):
         """Distractor ``index`` of the pool of `DISTRACTORS`, made from the seed on first use."""
@@ -85,12 +106,14 @@ class SceneAssets:
 def make_assets(objects: dict, settings: SceneSettings, seed: int) -> SceneAssets:
     """The per-dataset pools, drawn from ``seed`` (so every process builds the same ones)."""
     rng = np.random.default_rng([seed, 1])
-    tables = [_table(rng, i) for i in range(4)]
-    backgrounds = _background_images(settings.backgrounds)
-    if not backgrounds:
+    tables = [_table(image, i) for i, image in enumerate(_table_images(settings.tables, rng))]
+    backgrounds = _images(settings.backgrounds, "background")
+    rooms = settings.environments == "rooms"
+    environments = [] if settings.environments in ENVIRONMENTS else load_environments(settings.environments)
+    if not backgrounds and not rooms and not environments:
         _, width, height = settings.camera()
         backgrounds = [procedural_image(rng, height * 5 // 4, width * 5 // 4) for _ in range(12)]
-    return SceneAssets(objects, seed, tables, backgrounds)
+    return SceneAssets(objects, seed, tables, backgrounds, environments, rooms)
 
 
 def _distractor(rng, index: int):
@@ -116,31 +139,38 @@ def _distractor(rng, index: int):
     return model_from_trimesh(mesh, f"distractor-{index}")
 
 
-def _table(rng, index: int):
-    """A square textured plane at z = 0, ``TABLE_SIZE_M`` across, facing +z."""
+def _table_images(tables: str, rng) -> list:
+    """(T,T,3) uint8 table tops: four of each procedural material, four patterns, or the photos
+    of the folder ``tables``."""
+    if tables == "materials":
+        return [procedural_image(rng, 1024, 1024, kind) for kind in MATERIALS for _ in range(2)]
+    if tables == "patterns":
+        return [procedural_image(rng, 1024, 1024, kind) for kind in ("stripes", "tiles", "noise", "blobs")]
+    return _images(tables, "table")
+
+
+def _table(image: np.ndarray, index: int):
+    """A square plane at z = 0, ``TABLE_SIZE_M`` across, facing +z, showing ``image``."""
     h = TABLE_SIZE_M / 2
     vertices = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], dtype=float)
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
-    kind = ("stripes", "tiles", "noise", "blobs")[index % 4]
-    image = procedural_image(rng, 1024, 1024, kind)
-    from PIL import Image
-
     visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(image))
     return model_from_trimesh(trimesh.Trimesh(vertices, faces, visual=visual, process=False), f"table-{index}")
 
 
-def _background_images(folder: str) -> list:
+def _images(folder: str, what: str) -> list:
+    """The readable images (H,W,3) uint8 RGB of ``folder`` (none when it is empty text)."""
     if not folder:
         return []
     path = Path(folder)
     if not path.is_dir():
-        raise InputError("background folder not found", path)
+        raise InputError(f"{what} folder not found", path)
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p in files]
     images = [cv2.cvtColor(im, cv2.COLOR_BGR2RGB) for im in images if im is not None]
     if not images:
-        raise InputError("no readable images (.png, .jpg, .bmp) in background folder", path)
+        raise InputError(f"no readable images (.png, .jpg, .bmp) in {what} folder", path)
     return images
 
 
@@ -150,13 +180,15 @@ def _background_images(folder: str) -> list:
 @dataclass
 class Scene:
     """A sampled layout in the camera frame: object instances (id, model, 4x4 pose),
-    other visible things (distractors, table) as (model, pose), and the camera."""
+    other visible things (distractors, table) as (model, pose), the camera, and ``support``
+    the table's (4,4) pose (its +z up), None for floating objects."""
 
     objects: list
     others: list
     K: np.ndarray
     width: int
     height: int
+    support: np.ndarray | None = None
 
 
 def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) -> Scene:
@@ -172,40 +204,24 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) 
         occluders = _drawn_distractors(assets, settings.occluders, rng)
         distractors += occluders
     models = [assets.objects[i] for i in chosen] + distractors
+    table = None
     if settings.placement == "physics":
         with (timer or StageTimer())("physics"):
             poses, table = physics_layout(assets, models, len(occluders), settings, K, width, height, rng)
-        others = [(m, p) for m, p in zip(distractors, poses[count:])] + [table]
     elif settings.placement == "table":
         poses, table = table_layout(assets, models, settings, K, width, height, rng)
-        others = [(m, p) for m, p in zip(distractors, poses[count:])] + [table]
     else:
         poses = floating_layout(models, settings, K, width, height, rng)
-        others = [(m, p) for m, p in zip(distractors, poses[count:])]
+    others = [(m, p) for m, p in zip(distractors, poses[count:])] + ([table] if table else [])
     objects = [(i, assets.objects[i], p) for i, p in zip(chosen, poses[:count]) if p is not None]
     others = [(m, p) for m, p in others if p is not None]
-    return Scene(objects, others, K, width, height)
+    return Scene(objects, others, K, width, height, None if table is None else table[1])
 
 
 def _drawn_distractors(assets: SceneAssets, counts: tuple, rng) -> list:
     """Models of a number in ``counts`` (low, high) of distractors drawn from the pool."""
     count = int(rng.integers(counts[0], counts[1] + 1))
     return [assets.distractor(int(i)) for i in rng.integers(0, DISTRACTORS, count)]
-
-
-def sample_lights(settings: SceneSettings, rng) -> list:
-    """Directional lights from above the camera's hemisphere and point lights near it."""
-    lights = []
-    for _ in range(int(rng.integers(settings.lights[0], settings.lights[1] + 1))):
-        color = tuple(np.clip(1.0 + rng.normal(0, 0.08, 3), 0.7, 1.0))
-        intensity = float(rng.uniform(*settings.light_intensity))
-        if rng.random() < 0.6:
-            direction = np.array([rng.uniform(-1, 1), rng.uniform(0.2, 1.0), rng.uniform(0.3, 1.0)])
-            lights.append(Light("directional", tuple(direction / np.linalg.norm(direction)), color, intensity))
-        else:
-            position = rng.uniform([-1.0, -1.0, -0.2], [1.0, 0.2, 0.5])
-            lights.append(Light("point", tuple(position), color, intensity))
-    return lights
 
 
 def background(assets: SceneAssets, width: int, height: int, rng) -> np.ndarray:
@@ -229,24 +245,22 @@ def visible_box(mask: np.ndarray) -> list:
 
 
 def render_sample(renderer, assets: SceneAssets, settings: SceneSettings, seed: int, timer=None) -> Sample:
-    """The sample of ``seed``: scene, lit render, exact ground truth, sensor and filled depth."""
+    """The sample of ``seed``: scene, photographed render, exact ground truth, sensor and
+    filled depth."""
     timer = timer or StageTimer()
-    scene_rng, light_rng, background_rng, sensor_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
+    scene_rng, light_rng, background_rng, sensor_rng, camera_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5))
     with timer("sampling"):
         scene = sample_scene(assets, settings, scene_rng, timer)
-        lights = sample_lights(settings, light_rng)
-        ambient = float(light_rng.uniform(*settings.ambient))
-        backdrop = background(assets, scene.width, scene.height, background_rng)
-    with timer("rendering"):
         instances = [(m, p) for _, m, p in scene.objects] + scene.others
-        result = renderer.render(instances, scene.K, scene.width, scene.height, lit=True, lights=lights,
-                                 ambient=ambient)
+        look = sample_look(assets, settings, scene, [m for m, _ in instances], light_rng)
+        backdrop = background(assets, scene.width, scene.height, background_rng) if assets.backgrounds else None
+    with timer("rendering"):
+        result = renderer.render(instances, scene.K, scene.width, scene.height)
         alone = [shape.count for shape in silhouettes(renderer, [(m, p) for _, m, p in scene.objects],
                                                       scene.K, scene.width, scene.height)]
+    rgb = photograph(renderer, settings, instances, result, scene.K, look, backdrop, camera_rng, timer)
     with timer("sensor"):
-        empty = result.depth == 0
-        rgb = np.where(empty[..., None], backdrop, result.rgb)
         count = len(scene.objects)
         instance = np.where(result.instance <= count, result.instance, 0).astype(np.uint8)
         depth = apply_sensor(result.depth, sensor_model(settings.sensor), sensor_rng, scene.K)

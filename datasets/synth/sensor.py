@@ -262,14 +262,15 @@ def sensor_toml(model: SensorModel) -> str:
 
 def sensor_from_toml(path) -> SensorModel:
     """The `SensorModel` of a TOML file's ``[sensor]`` table (or its top level when it has
-    none; fields left out keep the structured-light defaults); `InputError` naming the file
-    on an unreadable file, an unknown key or a bad value."""
+    none, a ``[camera]`` table there left out; fields left out keep the structured-light
+    defaults); `InputError` naming the file on an unreadable file, an unknown key or a bad
+    value."""
     try:
         doc = tomllib.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
         reason = error.strerror if isinstance(error, OSError) and error.strerror else error
         raise InputError(f"cannot read sensor file ({reason})", path) from None
-    table = doc.get("sensor", doc)
+    table = doc["sensor"] if "sensor" in doc else {key: value for key, value in doc.items() if key != "camera"}
     known = {item.name for item in dataclasses.fields(SensorModel)}
     unknown = sorted(set(table) - known) if isinstance(table, dict) else None
     if unknown is None or unknown:

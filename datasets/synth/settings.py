@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from kpgen.constants import MAX_INSTANCES
+from kpgen.datasets.synth.camera import camera_model
 from kpgen.datasets.synth.holefill import DEFAULT_METHOD as HOLEFILL_DEFAULT, METHODS as HOLEFILL_METHODS
 from kpgen.datasets.synth.sensor import SensorModel, sensor_from_toml
 from kpgen.errors import InputError
@@ -20,6 +21,8 @@ INTRINSICS = {
     "linemod": (572.4114, 573.57043, 325.2611, 242.04899, 640, 480),
 }
 PLACEMENTS = ("table", "floating", "physics")
+ENVIRONMENTS = ("rooms", "uniform")
+TABLES = ("materials", "patterns")
 ARRANGEMENTS = ("scatter", "staged")
 
 
@@ -30,8 +33,18 @@ class SceneSettings:
     Lengths in metres, angles in degrees. ``intrinsics`` is "ycb" (YCB-Video's Kinect, the
     default), "linemod", or [fx, fy, cx, cy, width, height]. ``sensor`` names a
     `SensorModel` preset ("structured_light", "time_of_flight", "perfect") or a sensor TOML file
-    (`kpgen sensor fit --out sensor.toml`). ``backgrounds``
-    is a folder of images; procedural backgrounds when empty.
+    (`kpgen sensor fit --out sensor.toml`).
+
+    The picture (docs/datasets.md, "Pictures"): ``environments`` is "rooms" (procedural
+    rooms light the scene and show behind it), "uniform" (plain ambient light) or a folder
+    of equirectangular images; ``backgrounds`` a folder of photos shown behind the scene
+    instead (else the environment, or procedural patterns under "uniform"); ``tables``
+    "materials" (wood, laminate, cloth, paper), "patterns" (stripes, tiles, noise, blobs) or
+    a folder of photos. ``shadows`` from every light, ``shadow_softness`` px of filter;
+    ``ambient_occlusion`` its strength (0 = off) within ``occlusion_radius_m``; ``specular``
+    turns GGX reflection on, with ``roughness`` drawn per object and ``metallic_share`` of
+    them metal (a mesh's own material wins); lights of ``light_temperature_k``; ``colour_camera``
+    a `CameraModel` preset ("kinect", "ideal") or a camera TOML file.
     """
 
     placement: str = "table"
@@ -47,7 +60,18 @@ class SceneSettings:
     lights: tuple = (1, 3)
     light_intensity: tuple = (0.3, 0.8)
     ambient: tuple = (0.25, 0.5)
+    light_temperature_k: tuple = (2700.0, 6500.0)
+    environments: str = "rooms"
     backgrounds: str = ""
+    tables: str = "materials"
+    shadows: bool = True
+    shadow_softness: tuple = (1.0, 4.0)
+    ambient_occlusion: float = 1.0
+    occlusion_radius_m: float = 0.04
+    specular: bool = True
+    roughness: tuple = (0.25, 0.9)
+    metallic_share: float = 0.1
+    colour_camera: str = "kinect"
     sensor: str = "structured_light"
     holefill: str = HOLEFILL_DEFAULT
     max_depth_m: float = 3.0
@@ -168,9 +192,23 @@ def check_settings(settings: SceneSettings, source="config"):
         raise InputError("camera_distance must be 0 < low <= high (m)", source)
     if not -90 < settings.elevation_deg[0] <= settings.elevation_deg[1] < 90:
         raise InputError("elevation_deg must be -90 < low <= high < 90 (degrees)", source)
-    for name in ("lights", "light_intensity", "ambient"):
+    for name in ("lights", "light_intensity", "ambient", "shadow_softness", "roughness"):
         if not 0 <= getattr(settings, name)[0] <= getattr(settings, name)[1]:
             raise InputError(f"{name} must be 0 <= low <= high", source)
+    if not 1000 <= settings.light_temperature_k[0] <= settings.light_temperature_k[1] <= 20000:
+        raise InputError("light_temperature_k must be 1000 <= low <= high <= 20000 (kelvin)", source)
+    if settings.roughness[1] > 1:
+        raise InputError("roughness must lie in [0, 1]", source)
+    if not 0 <= settings.metallic_share <= 1:
+        raise InputError("metallic_share must lie in [0, 1]", source)
+    if not settings.ambient_occlusion >= 0 or not settings.occlusion_radius_m > 0:
+        raise InputError("ambient_occlusion must be >= 0 and occlusion_radius_m > 0 (m)", source)
+    for name, names in (("environments", ENVIRONMENTS), ("tables", TABLES)):
+        value = getattr(settings, name)
+        if value not in names and not Path(value).is_dir():
+            raise InputError(f"{name} {value!r} is neither one of {', '.join(names)} nor a folder", source)
+    if settings.backgrounds and not Path(settings.backgrounds).is_dir():
+        raise InputError(f"backgrounds {settings.backgrounds!r} is not a folder", source)
     if settings.holefill not in HOLEFILL_METHODS:
         raise InputError(f"holefill {settings.holefill!r} is not one of {', '.join(HOLEFILL_METHODS)}", source)
     if not settings.max_depth_m > 0:
@@ -182,6 +220,7 @@ def check_settings(settings: SceneSettings, source="config"):
                              "of 1..8192 pixels", source)
     settings.camera()
     sensor_model(settings.sensor, source)
+    camera_model(settings.colour_camera, source)
 
 
 def settings_dict(settings: SceneSettings) -> dict:

@@ -1,4 +1,7 @@
-"""Procedural images for synthetic scenes: backgrounds, table tops, distractor colours.
+"""Procedural images for synthetic scenes: backgrounds, table tops, distractor colours, and
+the materials of tables and rooms (wood, laminate, cloth, paper, paint), which mimic the
+statistics of the real thing: grain along one direction, planks and seams, a woven thread
+pattern, paper fibres, the faint mottling of a painted wall.
 
 Every function takes a `numpy.random.Generator` and returns (H,W,3) uint8 RGB.
 """
@@ -72,8 +75,82 @@ def blobs(rng, height: int, width: int) -> np.ndarray:
     return image
 
 
+def _tone(rng, hue: tuple, saturation: tuple, value: tuple) -> np.ndarray:
+    """(3,) float32 RGB of a colour drawn in HSV ranges (hue 0-180 as OpenCV, the others 0-255)."""
+    hsv = np.uint8([[[rng.uniform(*hue), rng.uniform(*saturation), rng.uniform(*value)]]])
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0].astype(np.float32)
+
+
+def _grain(rng, height: int, width: int, along: int) -> np.ndarray:
+    """(H,W) float32 in [0,1]: wood grain, fine streaks stretched ``along`` times along x, warped."""
+    streaks = cv2.resize(rng.random((height, max(2, width // along))).astype(np.float32), (width, height),
+                         interpolation=cv2.INTER_CUBIC)
+    warp = (smooth_noise(rng, height, width, 5) - 0.5) * height * 0.15
+    rows = (np.arange(height)[:, None] + warp).astype(np.float32)
+    cols = np.broadcast_to(np.arange(width, dtype=np.float32), (height, width))
+    rings = 0.5 + 0.5 * np.sin(rows / rng.uniform(2.0, 6.0) + smooth_noise(rng, height, width, 3) * 6)
+    grain = 0.6 * cv2.remap(streaks, cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT) + 0.4 * rings
+    return np.clip(grain, 0, 1)
+
+
+def wood(rng, height: int, width: int) -> np.ndarray:
+    """Solid wood: brown to honey tones, grain along x with slow rings and a little figure."""
+    light = _tone(rng, (8, 20), (70, 170), (150, 230))
+    dark = light * rng.uniform(0.45, 0.7)
+    t = _grain(rng, height, width, int(rng.integers(20, 60)))
+    return np.clip(dark + (light - dark) * t[..., None], 0, 255).astype(np.uint8)
+
+
+def laminate(rng, height: int, width: int) -> np.ndarray:
+    """Laminate flooring or a desk top: planks of wood print, each its own shade, with dark seams."""
+    plank = int(rng.integers(max(8, height // 10), max(9, height // 4)))
+    image = wood(rng, height, width).astype(np.float32)
+    for top in range(0, height, plank):
+        image[top:top + plank] *= rng.uniform(0.85, 1.1)
+        image[top:top + 1] *= 0.55
+        offset = int(rng.integers(0, width))
+        length = int(rng.integers(width // 3, width + 1))
+        for seam in range(offset % length, width, length):
+            image[top:top + plank, seam:seam + 1] *= 0.6
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def cloth(rng, height: int, width: int) -> np.ndarray:
+    """A woven tablecloth: warp and weft threads of two close colours, some in a check pattern."""
+    period = int(rng.integers(3, 7))
+    y, x = np.mgrid[0:height, 0:width]
+    over = ((x // period + y // period) % 2).astype(np.float32)
+    thread = 0.5 + 0.5 * np.cos(np.pi * ((x % period) / period - 0.5)) * np.cos(np.pi * ((y % period) / period - 0.5))
+    base = _colour(rng)
+    other = base * rng.uniform(0.6, 0.9) if rng.random() < 0.6 else _colour(rng)
+    check = int(rng.integers(8, 40)) * period
+    stripes = ((x // check + y // check) % 2).astype(np.float32) if rng.random() < 0.5 else np.zeros((height, width))
+    colour = base + (other - base) * np.clip(0.5 * over + stripes, 0, 1)[..., None]
+    fuzz = smooth_noise(rng, height, width, width // 2) * 0.15 + 0.85
+    return np.clip(colour * (0.75 + 0.25 * thread)[..., None] * fuzz[..., None], 0, 255).astype(np.uint8)
+
+
+def paper(rng, height: int, width: int) -> np.ndarray:
+    """Paper or card: a pale tone, faint blotches and fibres."""
+    tone = _tone(rng, (0, 180), (0, 35), (200, 250))
+    blotches = smooth_noise(rng, height, width, 6) * 0.06
+    fibres = cv2.GaussianBlur(rng.random((height, width)).astype(np.float32), (0, 0), 0.8) * 0.08
+    return np.clip(tone * (0.93 + blotches + fibres)[..., None], 0, 255).astype(np.uint8)
+
+
+def paint(rng, height: int, width: int) -> np.ndarray:
+    """A painted wall: one mostly muted colour with faint roller mottling."""
+    tone = _tone(rng, (0, 180), (0, 90), (120, 245))
+    mottle = smooth_noise(rng, height, width, 12) * 0.05 + smooth_noise(rng, height, width, 48) * 0.03
+    return np.clip(tone * (0.96 + mottle)[..., None], 0, 255).astype(np.uint8)
+
+
+MATERIALS = ("wood", "laminate", "cloth", "paper")  # what table tops are made of
+
+
 def procedural_image(rng, height: int, width: int, kind: str | None = None) -> np.ndarray:
-    """One image of ``kind`` (one of `KINDS`), or of a random kind."""
+    """One image of ``kind`` (one of `KINDS`, `MATERIALS` or "paint"), or of a random `KINDS`."""
     kind = kind or KINDS[int(rng.integers(len(KINDS)))]
-    return {"noise": noise, "gradient": gradient, "tiles": tiles, "stripes": stripes, "blobs": blobs}[kind](
+    return {"noise": noise, "gradient": gradient, "tiles": tiles, "stripes": stripes, "blobs": blobs,
+            "wood": wood, "laminate": laminate, "cloth": cloth, "paper": paper, "paint": paint}[kind](
         rng, height, width)
