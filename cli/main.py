@@ -104,9 +104,11 @@ def main():
 @click.option("--gl", default="egl", show_default=True, type=click.Choice(["egl", "osmesa"]),
               help="OpenGL platform for offscreen rendering.")
 @click.option("--appearance", default="auto", show_default=True,
-              type=click.Choice(["auto", "texture", "shading", "texture+shading"]),
+              type=click.Choice(["auto", "texture", "shading", "texture+shading", "photographic"]),
               help="What the detector sees: the unlit texture, the shading under fixed lights, or the "
-                   "texture lit by it; auto: texture, or shading for a mesh without texture or colours.")
+                   "texture lit by it; auto: texture, or shading for a mesh without texture or colours; "
+                   "photographic: views made like scenes' pictures (lights with shadows, materials, camera).")
+@click.option("--photographic", is_flag=True, help="Short for --appearance photographic.")
 @click.option("--elevation-deg", type=(float, float), default=None, metavar="LOW HIGH",
               help="Views only from this band of elevations above the object's x-y plane (+z up), "
                    "degrees  [default: the whole sphere].")
@@ -135,8 +137,9 @@ def main():
 @click.option("--jpeg-quality", default=0, show_default=True, type=click.IntRange(0, 100),
               help="JPEG re-encoding quality of every view (0: none).")
 def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, seed, image_size,
-                   radius_px, out_dir, name, vis, workers, gl, appearance, elevation_deg, distance_m, focal_px,
-                   poses_from, object_id, score_on_real, real_weight, blur_px, exposure, noise_std, jpeg_quality):
+                   radius_px, out_dir, name, vis, workers, gl, appearance, photographic, elevation_deg, distance_m,
+                   focal_px, poses_from, object_id, score_on_real, real_weight, blur_px, exposure, noise_std,
+                   jpeg_quality):
     """Choose SIFT-FPS keypoints for each mesh and write FFB6D keypoint files."""
     from functools import partial
 
@@ -176,6 +179,7 @@ def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, s
         from kpgen.datasets.analysis.keypoint_check import real_frames
 
         real = real_frames(poses_from, object_id, detector.lower(), radius_px)
+    appearance = "photographic" if photographic else appearance
     prepare_output_dir(out_dir)
     settings = JobSettings(n=n, views=views, holdout_views=holdout_views, detector=detector.lower(),
                            image_size=image_size, radius_px=radius_px, units=units, seed=seed,
@@ -184,7 +188,13 @@ def select_command(meshes, mesh_dir, n, views, holdout_views, detector, units, s
                            degradation=Degradation(blur_px, tuple(exposure), noise_std, jpeg_quality),
                            real_frames=real, real_weight=real_weight)
     jobs = [(path, name) for path in paths]
-    outcomes = _with_progress(run_batch(jobs, settings, out_dir, vis, workers, partial(shared_renderer, gl)), len(jobs))
+    if appearance == "photographic":
+        from kpgen.datasets.synth.photo import photographic_renderer
+
+        make_renderer = partial(photographic_renderer, gl)
+    else:
+        make_renderer = partial(shared_renderer, gl)
+    outcomes = _with_progress(run_batch(jobs, settings, out_dir, vis, workers, make_renderer), len(jobs))
     failed = _print_outcomes(outcomes)
     if failed:
         sys.exit(ERROR_EXIT)

@@ -295,3 +295,34 @@ def test_bad_picture_settings_are_refused(key, value, message):
 
     with pytest.raises(InputError, match=message):
         settings_from_dict({key: value}, "scenes.toml")
+
+
+def test_photographic_views_are_seeded_by_the_view_and_shade_a_colourless_mesh(renderer):
+    from kpgen.datasets.synth.photo import PhotographicViews
+
+    views = PhotographicViews(renderer)
+    sphere = model_from_trimesh(trimesh.creation.icosphere(3, radius=0.1), "grey")  # no colours: plain grey albedo
+    pose = _pose([0, 0, 0.6])
+    first, depth = views.render_colour([(sphere, pose)], K, W, H)
+    again, _ = views.render_colour([(sphere, pose)], K, W, H)
+    flat, _ = renderer.render_colour([(sphere, pose)], K, W, H)
+    assert np.array_equal(first, again)
+    grey = first[depth > 0].astype(float).mean(axis=1)
+    assert grey.std() > 2 * flat[depth > 0].astype(float).mean(axis=1).std() + 5  # lit and shadowed, not flat
+    turned, _ = views.render_colour([(sphere, _pose([0, 0, 0.6], trimesh.transformations.rotation_matrix(
+        0.5, [0, 1, 0])[:3, :3]))], K, W, H)
+    assert not np.array_equal(turned, first)  # another view draws other lights
+
+
+def test_select_photographic_writes_keypoints_of_a_colourless_mesh(tmp_path):
+    from click.testing import CliRunner
+
+    from kpgen.cli.main import main
+
+    mesh = tmp_path / "block.ply"
+    trimesh.creation.box(extents=[0.08, 0.05, 0.12]).export(mesh)
+    result = CliRunner().invoke(main, ["select", "--mesh", str(mesh), "-n", "4", "--views", "12", "--holdout-views",
+                                      "4", "--image-size", "160", "--photographic", "--out", str(tmp_path / "out")])
+    assert result.exit_code == 0, result.output
+    assert "on photographic" in result.output
+    assert np.loadtxt(tmp_path / "out" / "block_4_kps.txt").shape == (4, 3)

@@ -11,12 +11,13 @@ these is a scene setting and can be turned off (docs/datasets.md, "Pictures").
 Everything drawn comes from the generator handed in, so a seed gives the same bytes.
 """
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from kpgen.datasets.synth.camera import apply_camera, camera_model
-from kpgen.datasets.synth.rooms import room_radiance
+from kpgen.datasets.synth.rooms import random_room, room_environment, room_radiance
 from kpgen.render.environment import linear_to_srgb, lookup, srgb_to_linear
 from kpgen.render.occlusion import ambient_occlusion
 from kpgen.render.shading import Ambient, Light, Surface, dot, rotate, shade, surfels
@@ -152,3 +153,58 @@ def photograph(renderer, settings, instances, rendered, K, look: Look, photo, rn
                                 else srgb_to_linear(photo[rows, cols]))
     with timer("camera"):
         return apply_camera(linear_to_srgb(radiance), camera_model(settings.colour_camera), rng)
+
+
+VIEW_ROOMS = 4  # the rooms photographic views are lit by
+
+
+class PhotographicViews:
+    """A renderer whose `render_colour` photographs: the wrapped `kpgen.render.renderer.Renderer`'s
+    unlit render lit by drawn lights with shadows and ambient occlusion, in a procedural room,
+    with GGX materials and the colour camera of ``settings`` (a `SceneSettings`; its defaults
+    when None), over a black background. For `kpgen select --photographic`: keypoints chosen
+    on views like photographs. What a view draws is seeded by its pose, K and size, so a view
+    gives the same bytes whenever it is rendered. Everything else is the wrapped renderer's."""
+
+    def __init__(self, renderer, settings=None, seed: int = 0):
+        from kpgen.datasets.synth.settings import SceneSettings
+
+        self.renderer = renderer
+        self.settings = settings or SceneSettings()
+        self.seed = seed
+        self.rooms = {}
+
+    def __getattr__(self, name):
+        return getattr(self.renderer, name)
+
+    def render_colour(self, instances, K, width, height, background=(0, 0, 0)):
+        """(rgb (H,W,3) uint8 photographed, depth (H,W) float32 m, exact)."""
+        settings = self.settings
+        digest = hashlib.sha256(np.ascontiguousarray([np.asarray(p, float) for _, p in instances]).tobytes()
+                                + np.asarray(K, float).tobytes() + bytes(f"{width}x{height}", "ascii"))
+        rng = np.random.default_rng([self.seed, int.from_bytes(digest.digest()[:8], "little")])
+        rendered = self.renderer.render(instances, K, width, height)
+        surface = surfels(rendered.depth, K)
+        lights = sample_lights(settings, rng)
+        surfaces = sample_surfaces([m for m, _ in instances], settings, rng)
+        visibility = [shadow_visibility(self.renderer, instances, light, surface, rendered.depth.shape,
+                                        float(rng.uniform(*settings.shadow_softness)), rng) for light in lights]
+        occlusion = ambient_occlusion(rendered.depth, K, settings.occlusion_radius_m, settings.ambient_occlusion)
+        env = self._room(int(rng.integers(VIEW_ROOMS)))
+        rotation, _ = environment_rotation(None, rng)
+        ambient = Ambient(float(rng.uniform(*settings.ambient)), env, rotation)
+        radiance = shade(rendered.rgb, surface, lights, ambient, rendered.instance, surfaces, visibility, occlusion)
+        rgb = apply_camera(linear_to_srgb(radiance), camera_model(settings.colour_camera), rng)
+        return rgb, rendered.depth
+
+    def _room(self, index: int):
+        if index not in self.rooms:
+            self.rooms[index] = room_environment(random_room(np.random.default_rng([self.seed, 3, index])))
+        return self.rooms[index]
+
+
+def photographic_renderer(gl: str = "egl") -> PhotographicViews:
+    """`PhotographicViews` around this process's shared renderer for ``gl`` (picklable, for worker pools)."""
+    from kpgen.render.renderer import shared_renderer
+
+    return PhotographicViews(shared_renderer(gl))

@@ -23,7 +23,7 @@ import numpy as np
 
 from kpgen.mesh import MeshPart
 
-APPEARANCES = ("texture", "shading", "texture+shading")
+APPEARANCES = ("texture", "shading", "texture+shading", "photographic")
 CREASE_DEG = 30.0
 SHADING_LIGHTS = (((0.4, 0.6, 0.7), 0.55), ((-0.8, 0.1, 0.6), 0.30), ((0.1, -0.8, 0.6), 0.15))
 SHADING_AMBIENT = 0.15
@@ -98,8 +98,10 @@ def shading_image(normal_rgb: np.ndarray, mask: np.ndarray, rotation: np.ndarray
 
 def compose(appearance: str, albedo: np.ndarray | None, shading: np.ndarray | None) -> np.ndarray:
     """(H,W,3) uint8 image the detector sees: the unlit ``albedo`` (H,W,3) uint8 ("texture"),
-    the grey ``shading`` (H,W) float32 ("shading"), or the albedo lit by it ("texture+shading")."""
-    if appearance == "texture":
+    the grey ``shading`` (H,W) float32 ("shading"), or the albedo lit by it ("texture+shading").
+    "photographic" is the renderer's own picture (a `kpgen.datasets.synth.photo.PhotographicViews`
+    makes it: lights, shadows, materials, camera), passed as ``albedo``."""
+    if appearance in ("texture", "photographic"):
         return albedo
     if appearance == "shading":
         grey = np.clip(np.rint(shading * 255.0), 0, 255).astype(np.uint8)

@@ -107,7 +107,7 @@ def resolve_appearance(model, settings: JobSettings) -> str:
         return "texture" if model.has_appearance else "shading"
     if settings.appearance not in APPEARANCES:
         raise ValueError(f"unknown appearance {settings.appearance!r}; use auto or one of {', '.join(APPEARANCES)}")
-    if settings.appearance != "shading" and not model.has_appearance:
+    if settings.appearance not in ("shading", "photographic") and not model.has_appearance:
         raise InputError(f"mesh has no vertex colours or texture for --appearance {settings.appearance}; "
                          f"use --appearance shading (or auto)", model.path)
     return settings.appearance
@@ -184,7 +184,7 @@ def view_image(renderer, model, normals, pose, K, size: int, appearance: str):
     albedo = shading = None
     if appearance != "shading":
         albedo, depth = renderer.render_colour([(model, pose)], K, size, size)
-    if appearance != "texture":
+    if appearance not in ("texture", "photographic"):
         normal_rgb, depth = renderer.render_colour([(normals, pose)], K, size, size)
         shading = shading_image(normal_rgb, depth > 0, pose[:3, :3], K)
     return compose(appearance, albedo, shading), depth > 0
@@ -234,7 +234,7 @@ def run_job(path, settings: JobSettings, renderer, name: str | None = None) -> J
             raise InputError(f"-n {settings.n} is larger than the {SelectSettings.surface_samples} "
                              f"surface candidates", path)
         caster = SurfaceCaster(model)
-        normals = normal_model(model) if appearance != "texture" else None
+        normals = normal_model(model) if appearance not in ("texture", "photographic") else None
     K, distance = camera_setup(model, settings)
     size = image_side(model, settings)
     detector = make_detector(settings.detector)
