@@ -102,30 +102,47 @@ def irradiance(env: Environment, normals: np.ndarray) -> np.ndarray:
 
 def specular(env: Environment, directions: np.ndarray, roughness: np.ndarray) -> np.ndarray:
     """(3,N) float32 radiance along unit ``directions`` (3,N) prefiltered for ``roughness``
-    (N,) in [0, 1], interpolated between the two nearest `ROUGHNESS_LEVELS`."""
-    position = np.clip(roughness, 0.0, 1.0) * (len(ROUGHNESS_LEVELS) - 1)
-    low = np.minimum(position.astype(int), len(ROUGHNESS_LEVELS) - 2)
-    t = (position - low).astype(np.float32)
+    (N,) in [0, 1], interpolated between the two nearest `ROUGHNESS_LEVELS`. One lookup per
+    distinct roughness (a scene has one per material), in a copy blended for it."""
+    h, w = env.levels[0].shape[:2]
+    cols, rows = equirect_coordinates(directions, h, w)
     out = np.zeros(directions.shape, dtype=np.float32)
-    for level in range(len(ROUGHNESS_LEVELS) - 1):
-        chosen = np.nonzero(low == level)[0]
-        if len(chosen):
-            d = directions[:, chosen]
-            a, b = lookup(env.levels[level], d), lookup(env.levels[level + 1], d)
-            out[:, chosen] = a + (b - a) * t[chosen]
+    values, groups = np.unique(np.clip(roughness, 0.0, 1.0), return_inverse=True)
+    order = np.argsort(groups, kind="stable")
+    starts = np.searchsorted(groups[order], np.arange(len(values) + 1))
+    for k, value in enumerate(values):
+        chosen = order[starts[k]:starts[k + 1]]
+        out[:, chosen] = sample_points(_wrapped(_level(env, float(value))), cols[chosen] + 1, rows[chosen],
+                                       cv2.BORDER_REPLICATE).T
     return out
+
+
+def _level(env: Environment, roughness: float) -> np.ndarray:
+    """(h,w,3) float32 prefiltered copy for ``roughness``, blended from the two nearest levels."""
+    position = roughness * (len(ROUGHNESS_LEVELS) - 1)
+    low = min(int(position), len(ROUGHNESS_LEVELS) - 2)
+    t = np.float32(position - low)
+    return env.levels[low] + (env.levels[low + 1] - env.levels[low]) * t
+
+
+def equirect_coordinates(directions: np.ndarray, h: int, w: int) -> tuple:
+    """(cols (N,), rows (N,)) float32 pixel coordinates of unit ``directions`` (3,N) in an
+    (h, w) equirectangular image (see the module docstring)."""
+    theta = np.arccos(np.clip(directions[2], -1.0, 1.0))
+    phi = np.arctan2(directions[1], directions[0])
+    return (phi + np.pi) * np.float32(w / (2 * np.pi)) - 0.5, theta * np.float32(h / np.pi) - 0.5
+
+
+def _wrapped(image: np.ndarray) -> np.ndarray:
+    """``image`` (h,w,3) with one column wrapped round on each side, for bilinear sampling in azimuth."""
+    return np.concatenate([image[:, -1:], image, image[:, :1]], axis=1)
 
 
 def lookup(image: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """(3,N) float32 bilinear samples of an equirectangular (H,W,3) image along unit
     ``directions`` (3,N); wraps in azimuth."""
-    h, w = image.shape[:2]
-    theta = np.arccos(np.clip(directions[2], -1.0, 1.0))
-    phi = np.arctan2(directions[1], directions[0])
-    cols = (phi + np.pi) * np.float32(w / (2 * np.pi)) - 0.5
-    rows = theta * np.float32(h / np.pi) - 0.5
-    padded = np.concatenate([image[:, -1:], image, image[:, :1]], axis=1)  # wrap one column each side
-    return sample_points(padded, cols + 1, rows, cv2.BORDER_REPLICATE).T
+    cols, rows = equirect_coordinates(directions, *image.shape[:2])
+    return sample_points(_wrapped(image), cols + 1, rows, cv2.BORDER_REPLICATE).T
 
 
 def sample_points(image: np.ndarray, cols: np.ndarray, rows: np.ndarray, border: int) -> np.ndarray:

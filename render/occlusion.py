@@ -37,10 +37,15 @@ def ambient_occlusion(depth: np.ndarray, K: np.ndarray, radius: float, strength:
 
 def _occlusion(depth: np.ndarray, K: np.ndarray, radius: float) -> np.ndarray:
     """(h,w) float32 mean occlusion in [0,1] of each pixel's neighbours within ``radius`` m."""
-    points = backproject(depth, K).astype(np.float32)
-    normals = np.stack(normal_components(depth, K), axis=-1)
+    points = np.moveaxis(backproject(depth, K).astype(np.float32), -1, 0)  # (3,h,w): one plane per axis
+    normals = normal_components(depth, K)
     present = depth > 0
     pixels = radius * K[0, 0] / float(np.median(depth[present]))
+    inverse_square = np.float32(1.0 / radius ** 2)
+    h, w = depth.shape
+    reach = int(np.ceil(pixels)) + 1
+    padded = np.pad(points, ((0, 0), (reach, reach), (reach, reach)), mode="edge")  # shifts become views
+    padded_present = np.pad(present, reach, mode="edge")
     total = np.zeros(depth.shape, dtype=np.float32)
     for angle in np.arange(DIRECTIONS) * (2 * np.pi / DIRECTIONS):
         for fraction in (0.5, 1.0):
@@ -48,18 +53,13 @@ def _occlusion(depth: np.ndarray, K: np.ndarray, radius: float) -> np.ndarray:
             dv = int(round(np.sin(angle) * pixels * fraction))
             if du == 0 and dv == 0:
                 continue
-            neighbour, there = _shifted(points, du, dv), _shifted(present, du, dv)
-            offset = neighbour - points
-            distance = np.linalg.norm(offset, axis=-1)
-            cosine = np.sum(offset * normals, axis=-1) / np.maximum(distance, 1e-6)
-            fade = np.clip(1.0 - (distance / radius) ** 2, 0.0, 1.0)
-            total += np.where(there, np.maximum(cosine - _BIAS, 0.0) / (1 - _BIAS) * fade, 0.0)
-    return np.where(present, total / (2 * DIRECTIONS), 0.0).astype(np.float32)
+            window = (slice(reach + dv, reach + dv + h), slice(reach + du, reach + du + w))
+            offset = [shifted[window] - c for shifted, c in zip(padded, points)]
+            squared = offset[0] * offset[0] + offset[1] * offset[1] + offset[2] * offset[2]
+            along = offset[0] * normals[0] + offset[1] * normals[1] + offset[2] * normals[2]
+            cosine = along / np.sqrt(np.maximum(squared, 1e-12))
+            fade = np.clip(1.0 - squared * inverse_square, 0.0, 1.0)
+            hidden = np.maximum(cosine - _BIAS, 0.0) * fade
+            total += np.where(padded_present[window], hidden, 0.0)
+    return np.where(present, total / ((1 - _BIAS) * 2 * DIRECTIONS), 0.0).astype(np.float32)
 
-
-def _shifted(image: np.ndarray, du: int, dv: int) -> np.ndarray:
-    """``image`` (h,w,...) read at (v + dv, u + du), edges repeated."""
-    h, w = image.shape[:2]
-    rows = np.clip(np.arange(h) + dv, 0, h - 1)
-    cols = np.clip(np.arange(w) + du, 0, w - 1)
-    return image[rows][:, cols]

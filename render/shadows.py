@@ -16,6 +16,7 @@ from kpgen.render.shading import rotate
 from kpgen.render.renderer import Projection
 
 TAPS = 12
+MAP_SCALE = 0.5  # shadow-map pixels per image pixel along each axis
 _MAX_HALF_ANGLE = np.radians(75.0)  # a point light's map covers at most 150 degrees
 
 
@@ -34,9 +35,9 @@ def shadow_visibility(renderer, instances, light, surface, shape: tuple, softnes
     out = np.ones((h, w), dtype=np.float32)
     if not len(rows) or not instances:
         return out
-    view, projection = light_camera(light, surface.points, instances, w, h)
-    shadow_depth = renderer.render_depth_view(instances, view, projection, w, h)
-    in_light = rotate(view[:3, :3], surface.points) + view[:3, 3:].astype(np.float32)
+    map_w, map_h = max(16, int(w * MAP_SCALE)), max(16, int(h * MAP_SCALE))
+    view, projection, in_light = light_camera(light, surface.points, instances, map_w, map_h)
+    shadow_depth = renderer.render_depth_view(instances, view, projection, map_w, map_h)
     texel = _texel_metres(projection, in_light[2])
     in_light += rotate(view[:3, :3], surface.normals) * texel  # one shadow-map pixel off the surface
     uv = projection.project(in_light)
@@ -50,8 +51,9 @@ def shadow_visibility(renderer, instances, light, surface, shape: tuple, softnes
 
 
 def light_camera(light, points: np.ndarray, instances, width: int, height: int):
-    """(view (4,4) camera frame -> light frame, `Projection`) whose (width, height) map covers
-    ``points`` (3,N, camera frame) and sees every caster of ``instances`` in front of them."""
+    """(view (4,4) camera frame -> light frame, `Projection`, ``points`` in the light frame
+    (3,N)): a (width, height) map that covers ``points`` (3,N, camera frame) and sees every
+    caster of ``instances`` in front of them."""
     if light.kind == "directional":
         forward = np.asarray(light.vector, dtype=float)
         rotation = _look_rotation(forward / np.linalg.norm(forward))
@@ -59,10 +61,11 @@ def light_camera(light, points: np.ndarray, instances, width: int, height: int):
         low, high = local.min(axis=1).astype(float), local.max(axis=1).astype(float)
         centre = (low + high) / 2
         near = min(_caster_near(instances, rotation), low[2]) - 0.05
-        view = _view(rotation, -np.array([centre[0], centre[1], near]))
+        shift = -np.array([centre[0], centre[1], near])
         span = np.maximum(high[:2] - low[:2], 1e-3) * 1.05
         scale = min(width / span[0], height / span[1])
-        return view, Projection(True, scale, scale, width / 2 - 0.5, height / 2 - 0.5, 0.01, high[2] - near + 0.05)
+        projection = Projection(True, scale, scale, width / 2 - 0.5, height / 2 - 0.5, 0.01, high[2] - near + 0.05)
+        return _view(rotation, shift), projection, local + shift.astype(np.float32)[:, None]
     position = np.asarray(light.vector, dtype=float)
     target = points.mean(axis=1) - position
     rotation = _look_rotation(target / max(np.linalg.norm(target), 1e-9))
@@ -72,8 +75,8 @@ def light_camera(light, points: np.ndarray, instances, width: int, height: int):
     tangent = np.minimum(slopes * 1.05, np.tan(_MAX_HALF_ANGLE))
     f = min(width / 2 / tangent[0], height / 2 / tangent[1])
     far = max(float(local[2].max()), 0.1) + 0.05
-    view = _view(rotation, -rotation @ position)
-    return view, Projection(False, f, f, width / 2 - 0.5, height / 2 - 0.5, 0.01, far)
+    projection = Projection(False, f, f, width / 2 - 0.5, height / 2 - 0.5, 0.01, far)
+    return _view(rotation, -rotation @ position), projection, local
 
 
 def _look_rotation(forward: np.ndarray) -> np.ndarray:
