@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from kpgen.cli.options import holefill_option, keypoints_dir_option
+from kpgen.cli.options import holefill_option, keypoints_dir_option, share_options
 from kpgen.errors import InputError
 
 
@@ -119,7 +119,9 @@ def export_ycbv_command(dataset, out, layout, video, vertmap, split_instances):
 @click.option("--shard-size", default=500, show_default=True, type=click.IntRange(min=1))
 @holefill_option
 @keypoints_dir_option("obj_XXXXXX_8_kps.txt and obj_XXXXXX_corners.txt, as `kpgen select --mesh-dir` writes them")
-def from_bop_command(bop_dir, split, scenes, out, shard_size, holefill, keypoints_dir):
+@share_options
+def from_bop_command(bop_dir, split, scenes, out, shard_size, holefill, keypoints_dir, workers, shard_index,
+                     num_shards):
     """Convert real BOP data (LM, LM-O, YCB-V, T-LESS layouts) into shards, with filled depth."""
     from kpgen.datasets.convert.from_bop import from_bop
 
@@ -129,7 +131,8 @@ def from_bop_command(bop_dir, split, scenes, out, shard_size, holefill, keypoint
         raise InputError(f"--scenes must be comma-separated integers, got {scenes!r}") from None
     _writable_if_there(out)
     summary = from_bop(bop_dir, split, out, _renderer(), scenes=scene_ids, shard_size=shard_size,
-                       holefill=holefill, keypoints_dir=keypoints_dir)
+                       holefill=holefill, keypoints_dir=keypoints_dir, workers=workers, shard_index=shard_index,
+                       num_shards=num_shards)
     _print_summary(summary)
 
 
@@ -142,7 +145,8 @@ def from_bop_command(bop_dir, split, scenes, out, shard_size, holefill, keypoint
 @click.option("--shard-size", default=500, show_default=True, type=click.IntRange(min=1))
 @holefill_option
 @keypoints_dir_option("NAME_8_kps.txt and NAME_corners.txt, e.g. FFB6D's ycb_kps/")
-def from_ycbv_command(root, out, split, videos, shard_size, holefill, keypoints_dir):
+@share_options
+def from_ycbv_command(root, out, split, videos, shard_size, holefill, keypoints_dir, workers, shard_index, num_shards):
     """Convert YCB-Video in its own layout (data/NNNN/XXXXXX-*, image_sets, models) into shards."""
     from kpgen.datasets.convert.from_ycbv import from_ycbv
 
@@ -152,7 +156,8 @@ def from_ycbv_command(root, out, split, videos, shard_size, holefill, keypoints_
         raise InputError(f"--videos must be comma-separated video numbers, got {videos!r}") from None
     _writable_if_there(out)
     summary = from_ycbv(root, out, _renderer(), split=split, videos=video_ids, shard_size=shard_size,
-                        holefill=holefill, keypoints_dir=keypoints_dir)
+                        holefill=holefill, keypoints_dir=keypoints_dir, workers=workers, shard_index=shard_index,
+                        num_shards=num_shards)
     _print_summary(summary)
 
 
@@ -166,14 +171,17 @@ def from_ycbv_command(root, out, split, videos, shard_size, holefill, keypoints_
 @click.option("--shard-size", default=500, show_default=True, type=click.IntRange(min=1))
 @holefill_option
 @keypoints_dir_option("NAME_8_kps.txt and NAME_corners.txt, e.g. FFB6D's kps_orb9_fps/")
-def from_linemod_command(root, out, objects, split, shard_size, holefill, keypoints_dir):
+@share_options
+def from_linemod_command(root, out, objects, split, shard_size, holefill, keypoints_dir, workers, shard_index,
+                         num_shards):
     """Convert LineMOD in its preprocessed layout (Linemod_preprocessed: data/NN/, models/) into shards."""
     from kpgen.datasets.convert.from_linemod import from_linemod
 
     names = [name.strip() for name in objects.split(",") if name.strip()] or None
     _writable_if_there(out)
     summary = from_linemod(root, out, _renderer(), objects=names, split=split, shard_size=shard_size,
-                           holefill=holefill, keypoints_dir=keypoints_dir)
+                           holefill=holefill, keypoints_dir=keypoints_dir, workers=workers,
+                           shard_index=shard_index, num_shards=num_shards)
     _print_summary(summary)
 
 

@@ -25,6 +25,7 @@ against the mesh: a keypoint off its surface, or a corner off its bounding box, 
 """
 
 import json
+import os
 import tomllib
 import warnings
 from dataclasses import dataclass
@@ -39,6 +40,9 @@ from kpgen.keypoints.files import read_points
 from kpgen.keypoints.job import JobSettings, run_job, write_result
 from kpgen.mesh import find_meshes, load_model
 from kpgen.objects import ObjectRecord
+from kpgen.render.renderer import shared_renderer
+from kpgen.signals import raise_pending_stop
+from kpgen.workers import WorkerPool
 
 OFF_MESH_TOLERANCE = 0.01  # a given keypoint (corner) farther than this x diameter from the surface (box) is reported
 
@@ -253,6 +257,34 @@ def select_object(obj: LibraryObject, n_keypoints: int, renderer, cache_dir=None
         Path(cache_dir).mkdir(parents=True, exist_ok=True)
         write_result(result, cache_dir)
     return result.selection.keypoints, list(result.selection.warnings)
+
+
+def select_objects(objects: list, n_keypoints: int, gl: str, cache_dir=None, workers: int = 1,
+                   renderer=None) -> list:
+    """The `select_object` results of ``objects``, in order: one after another in this process
+    (on ``renderer``, else the process's renderer for ``gl``) with one worker, else one object
+    per task in a pool of up to ``workers`` processes, each with a GL context of its own."""
+    if workers <= 1:
+        renderer = renderer or shared_renderer(gl)
+        return [select_object(obj, n_keypoints, renderer, cache_dir) for obj in objects]
+    with WorkerPool(min(workers, len(objects)), _start_selector, (gl,)) as pool:
+        futures = [pool.submit(_select_in_worker, obj, n_keypoints, gl, cache_dir) for obj in objects]
+        results = []
+        for future in futures:
+            results.append(future.result())
+            raise_pending_stop()
+        return results
+
+
+def _start_selector(gl: str):
+    """Set up a keypoint-selection worker: one software-rasteriser thread (the workers share
+    the cores) and the process's renderer, loaded before its first object."""
+    os.environ["LP_NUM_THREADS"] = "1"
+    shared_renderer(gl)
+
+
+def _select_in_worker(obj, n_keypoints: int, gl: str, cache_dir) -> tuple:
+    return select_object(obj, n_keypoints, shared_renderer(gl), cache_dir)
 
 
 def library_records(objects, n_keypoints: int, renderer=None, cache_dir=None, notify=None,

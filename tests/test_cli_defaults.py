@@ -46,7 +46,7 @@ SOURCES = [  # (command path, what its defaults come from, options that must be 
                                 "radius_px", "appearance", "real_weight"}),
     (("scenes", "generate"), Job, {"shard_size", "workers", "shard_index", "num_shards", "seed", "gl"}),
     (("fill-depth",), holefill.fill_depth, {"method", "blur", "max_depth"}),
-    (("shards", "from-bop"), from_bop, {"holefill", "shard_size"}),
+    (("shards", "from-bop"), from_bop, {"holefill", "shard_size", "workers", "shard_index", "num_shards"}),
     (("scenes", "fit-config"), fit_config, {"calibrate_scenes", "calibrate_trials", "seed", "workers"}),
 ]
 

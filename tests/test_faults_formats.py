@@ -317,7 +317,7 @@ def test_from_bop_rerun_writes_a_damaged_listed_shard_again(many, converted, tmp
     shutil.copytree(converted, out)
     flip_in(out / shard_name(MANY - 2), "rgb")
     result = run("shards", "from-bop", many, "--split", "test", "--out", out, "--shard-size", 1)
-    assert summary_of(result)["shards_resumed"] == MANY - 2
+    assert summary_of(result)["shards_resumed"] == MANY - 1  # the damaged one alone is written again
     assert f"kpgen: {out / shard_name(MANY - 2)} was damaged since it was written" in result.stderr, detail(result)
     assert files_of(out) == files_of(converted)
 

@@ -301,3 +301,19 @@ def test_load_meta_and_image_set_refuse_malformed_files(tmp_path):
     listing.write_text("0048/000001\n48/1\n")
     with pytest.raises(InputError, match="line 2: expected VIDEO/FRAME"):
         load_image_set(listing)
+
+
+@pytest.mark.parametrize("compressed", [True, False], ids=["compressed", "uncompressed"])
+def test_load_meta_reads_what_scipy_reads_and_names_a_truncated_file(tmp_path, compressed):
+    """load_meta passes over vertmap without inflating it; the four variables are scipy's own."""
+    path = tmp_path / "000001-meta.mat"
+    scipy.io.savemat(str(path), {k: v for k, v in meta_of(1).items() if not k.startswith("__")},
+                     do_compression=compressed)
+    for source in (VIDEO / "000001-meta.mat", path):
+        meta, expected = load_meta(source), scipy.io.loadmat(str(source))
+        assert np.array_equal(meta.poses, expected["poses"].transpose(2, 0, 1))
+        assert meta.class_ids.tolist() == expected["cls_indexes"].ravel().tolist()
+        assert np.array_equal(meta.K, expected["intrinsic_matrix"]) and meta.factor_depth == 10000.0
+    path.write_bytes(path.read_bytes()[:5000])  # inside vertmap, before poses
+    with pytest.raises(InputError, match="cannot read meta.mat .*truncated"):
+        load_meta(path)

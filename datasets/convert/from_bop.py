@@ -12,6 +12,7 @@ reading (one-sided: a reading farther than the object means nothing stands in fr
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -22,6 +23,7 @@ from kpgen.datasets.convert.frames import ImportPlan, assemble_sample, import_se
 from kpgen.datasets.formats.bop import (DEPTH_SUFFIXES, RGB_FOLDERS, SCENE_NAME, check_depth_scale,
                                         check_gt_info_entry, is_symmetric, load_models_info, load_rgbd,
                                         load_scene_camera, load_scene_gt, load_scene_gt_info)
+from kpgen.datasets.store.batch import check_share
 from kpgen.datasets.synth.holefill import DEFAULT_METHOD
 from kpgen.errors import InputError
 from kpgen.io import IMAGE_SUFFIXES, image_size, read_image
@@ -280,7 +282,7 @@ def _stored_instances(frame: _Frame, kept: list, shape: tuple) -> np.ndarray:
 @stop_signals_first
 def from_bop(bop_dir, split: str, out_dir, renderer, scenes=None, shard_size: int = 500, n_keypoints: int = 8,
              progress=None, visib_tolerance_mm: float = VISIB_TOLERANCE_MM, holefill: str = DEFAULT_METHOD,
-             keypoints_dir=None) -> dict:
+             keypoints_dir=None, workers: int = 1, shard_index: int = 0, num_shards: int = 1) -> dict:
     """Convert the BOP scenes of ``split`` into a kpgen dataset (shards + manifest) in ``out_dir``.
 
     Args:
@@ -294,11 +296,13 @@ def from_bop(bop_dir, split: str, out_dir, renderer, scenes=None, shard_size: in
         shard_size: most samples per shard (a shard also ends where the image size changes).
         n_keypoints: keypoints per object for the manifest's library (``kpgen select`` files
             next to the mesh are used when present, else SIFT-FPS runs, a few seconds an object).
-        progress: called as ``progress(done, total)`` after each frame (frames of this run).
+        progress: called as ``progress(done, total)`` after each shard (frames of this run).
         visib_tolerance_mm: the visibility tolerance of rendered instance masks.
         holefill: the `kpgen.datasets.synth.holefill.fill_depth` method of ``depth_filled``.
         keypoints_dir: a folder of point files ``obj_XXXXXX_N_kps.txt`` (and, where there,
             ``obj_XXXXXX_corners.txt``) used as they are, as `kpgen select --mesh-dir` writes them.
+        workers, shard_index, num_shards: processes making the shards, and this job's share
+            of them (`run_import`); the bytes are those of one worker and one job.
 
     Per frame (sorted scene id, then image id): ``pose`` (M,3,4) float32 metres
     (``R = cam_R_m2c``, ``t = cam_t_m2c / 1000``), ``K`` float32, ``depth`` uint16 mm
@@ -315,10 +319,11 @@ def from_bop(bop_dir, split: str, out_dir, renderer, scenes=None, shard_size: in
     Instances whose ``models/obj_XXXXXX.ply`` is missing are dropped (one note per object
     id); frames without a depth (or colour) image are skipped with a note each.
 
-    Returns a summary: out_dir, samples, shards, shards_written, shards_resumed, scenes,
-    objects (ids in the library), frames_skipped ("SCENE/IMAGE"), instances_dropped (in the
-    frames this run converted), masks ("mask_visib" or "rendered" per scene id), seconds
-    (per stage) and notes. Each shard's manifest entry lists its frames as [scene, image].
+    Returns a summary: out_dir, samples, shards, shards_written, shards_resumed,
+    shards_made_elsewhere (`run_import`), scenes, objects (ids in the library), frames_skipped
+    ("SCENE/IMAGE"), instances_dropped (in the frames this run converted), masks ("mask_visib"
+    or "rendered" per scene id), seconds (per stage) and notes. Each shard's manifest entry
+    lists its frames as [scene, image].
 
     Raises `InputError` naming the file or folder on a missing folder, split, scene, table,
     depth_scale or mask, on malformed JSON, on undecodable images and on images that do not
@@ -326,6 +331,7 @@ def from_bop(bop_dir, split: str, out_dir, renderer, scenes=None, shard_size: in
     is written. A conversion that fails or is interrupted keeps only its complete, listed
     shards (none: the folder is left as it was found), and the same call again continues.
     """
+    check_share(workers, shard_index, num_shards)  # before the scan (minutes for a whole dataset)
     bop_dir = Path(bop_dir).absolute()
     scan = scan_split(bop_dir, split, scenes)
     with signals_held():  # whole, see run_import
@@ -336,10 +342,7 @@ def from_bop(bop_dir, split: str, out_dir, renderer, scenes=None, shard_size: in
     source = {"kind": "bop", "bop_dir": str(bop_dir), "split": split, "scenes": scan.scene_ids}
     settings = import_settings("bop", shard_size, n_keypoints, holefill, keypoints_dir,
                                visib_tolerance_mm=float(visib_tolerance_mm))
-
-    def make_sample(frame, models, timer):
-        return frame_sample(frame, models, renderer, holefill, timer, visib_tolerance_mm)
-
+    make_sample = partial(frame_sample, holefill=holefill, tolerance_mm=visib_tolerance_mm)
     plan = ImportPlan(source, settings, library, scan.frames, make_sample, scan.notes)
-    summary = run_import(plan, out_dir, renderer, progress)
+    summary = run_import(plan, out_dir, renderer, progress, workers, shard_index, num_shards)
     return dict(summary, scenes=scan.scene_ids, frames_skipped=scan.skipped, masks=scan.masks)

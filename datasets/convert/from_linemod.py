@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -25,6 +26,7 @@ from kpgen.datasets.convert.frames import ImportPlan, assemble_sample, import_se
 from kpgen.datasets.formats.bop import is_symmetric, load_rgbd
 from kpgen.datasets.formats.linemod import (OBJECT_NAMES, SYMMETRIC_IDS, frame_file, load_gt, load_info,
                                             load_models_info, load_split, object_ids)
+from kpgen.datasets.store.batch import check_share
 from kpgen.datasets.synth.holefill import DEFAULT_METHOD
 from kpgen.errors import InputError
 from kpgen.geometry import to_homogeneous
@@ -248,7 +250,8 @@ def _instance_map(gt: list, own: int, mask: np.ndarray, models: dict, renderer, 
 @stop_signals_first
 def from_linemod(root, out_dir, renderer, objects=None, split: str = "test", shard_size: int = 500,
                  n_keypoints: int = 8, holefill: str = DEFAULT_METHOD, keypoints_dir=None, progress=None,
-                 visib_tolerance_mm: float = VISIB_TOLERANCE_MM) -> dict:
+                 visib_tolerance_mm: float = VISIB_TOLERANCE_MM, workers: int = 1, shard_index: int = 0,
+                 num_shards: int = 1) -> dict:
     """Convert LineMOD frames of the preprocessed layout into a kpgen dataset in ``out_dir``.
 
     Args:
@@ -266,8 +269,10 @@ def from_linemod(root, out_dir, renderer, objects=None, split: str = "test", sha
         keypoints_dir: a folder of FFB6D point files (``NAME_N_kps.txt``, ``NAME_corners.txt``;
             FFB6D's ``kps_orb9_fps/``) used as the library's keypoints and corners; without it,
             ``kpgen select`` files next to the meshes are used, or SIFT-FPS runs.
-        progress: called as ``progress(done, total)`` after each frame (frames of this run).
+        progress: called as ``progress(done, total)`` after each shard (frames of this run).
         visib_tolerance_mm: the depth tolerance of the rendered masks of the other objects.
+        workers, shard_index, num_shards: processes making the shards, and this job's share
+            of them (`run_import`); the bytes are those of one worker and one job.
 
     Per frame (folder, then frame order; named [NN, frame] in the manifest): every object
     gt.yml lists, ``pose`` (``R = cam_R_m2c``, ``t = cam_t_m2c / 1000``), ``K`` from info.yml,
@@ -277,12 +282,14 @@ def from_linemod(root, out_dir, renderer, objects=None, split: str = "test", sha
     Library: object id NN, the FFB6D name, ``models/obj_NN.ply`` in mm, eggbox and glue
     symmetric (and objects models_info.yml gives symmetries).
 
-    Returns a summary: out_dir, samples, shards, shards_written, shards_resumed, folders,
-    objects, instances_dropped (0), seconds (per stage) and notes. Raises `InputError` naming
-    the file before anything is written on a missing file or malformed table, an object
-    without a model or a model without points, images whose sizes differ, and keypoint files
-    that do not hold ``n_keypoints`` (corners: 8) finite points.
+    Returns a summary: out_dir, samples, shards, shards_written, shards_resumed,
+    shards_made_elsewhere (`run_import`), folders, objects, instances_dropped (0), seconds (per
+    stage) and notes. Raises `InputError` naming the file before anything is written on a
+    missing file or malformed table, an object without a model or a model without points,
+    images whose sizes differ, and keypoint files that do not hold ``n_keypoints`` (corners: 8)
+    finite points.
     """
+    check_share(workers, shard_index, num_shards)  # before the scan (minutes for a whole dataset)
     root = Path(root).absolute()
     scan = scan_linemod(root, objects, split)
     with signals_held():  # whole, see run_import
@@ -294,10 +301,7 @@ def from_linemod(root, out_dir, renderer, objects=None, split: str = "test", sha
     source = {"kind": "linemod", "root": str(root), "split": split, "folders": scan.folders}
     settings = import_settings("linemod", shard_size, n_keypoints, holefill, keypoints_dir,
                                visib_tolerance_mm=float(visib_tolerance_mm))
-
-    def make_sample(frame, models, timer):
-        return frame_sample(frame, models, renderer, holefill, timer, visib_tolerance_mm)
-
+    make_sample = partial(frame_sample, holefill=holefill, tolerance_mm=visib_tolerance_mm)
     plan = ImportPlan(source, settings, library, scan.frames, make_sample, scan.notes)
-    summary = run_import(plan, out_dir, renderer, progress)
+    summary = run_import(plan, out_dir, renderer, progress, workers, shard_index, num_shards)
     return dict(summary, folders=scan.folders)

@@ -16,6 +16,7 @@ the visible fraction and the verification re-render need a surface.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -24,6 +25,7 @@ import numpy as np
 from kpgen.datasets.convert.frames import ImportPlan, assemble_sample, import_settings, run_import
 from kpgen.datasets.formats.ycbv import (FRAME_FILES, FrameId, Meta, YCBV_SYMMETRIC, frame_paths, load_classes,
                                          load_image_set, load_meta, model_file)
+from kpgen.datasets.store.batch import check_share
 from kpgen.datasets.synth.holefill import DEFAULT_METHOD
 from kpgen.errors import InputError
 from kpgen.io import image_size, read_image
@@ -226,7 +228,8 @@ def _library(scan: YcbvScan, keypoints_dir, n_keypoints: int) -> list:
 
 @stop_signals_first
 def from_ycbv(root, out_dir, renderer, split: str = "all", videos=None, shard_size: int = 500, n_keypoints: int = 8,
-              holefill: str = DEFAULT_METHOD, keypoints_dir=None, progress=None) -> dict:
+              holefill: str = DEFAULT_METHOD, keypoints_dir=None, progress=None, workers: int = 1,
+              shard_index: int = 0, num_shards: int = 1) -> dict:
     """Convert YCB-Video frames in the dataset's own layout into a kpgen dataset in ``out_dir``.
 
     Args:
@@ -241,7 +244,9 @@ def from_ycbv(root, out_dir, renderer, split: str = "all", videos=None, shard_si
         holefill: the `kpgen.datasets.synth.holefill.fill_depth` method of ``depth_filled``.
         keypoints_dir: a folder of FFB6D point files (its ``ycb_kps/``): ``NAME_N_kps.txt`` for
             every object converted and, where there, ``NAME_corners.txt``, used as they are.
-        progress: ``progress(done, total)`` after each frame of this run.
+        progress: ``progress(done, total)`` after each shard (frames of this run).
+        workers, shard_index, num_shards: processes making the shards, and this job's share
+            of them (`run_import`); the bytes are those of one worker and one job.
 
     Keypoints come from ``keypoints_dir``, else from ``kpgen select`` files next to the mesh;
     without either, a mesh without texture or vertex colours (as when its MTL names an absent
@@ -251,16 +256,13 @@ def from_ycbv(root, out_dir, renderer, split: str = "all", videos=None, shard_si
     naming the file on bad input, everything but the image data and the meshes checked before
     anything is written (a failed conversion leaves the folder as it was found).
     """
+    check_share(workers, shard_index, num_shards)  # before the scan (minutes for a whole dataset)
     root = Path(root).absolute()
     scan = scan_ycbv(root, split, videos)
     library = _library(scan, keypoints_dir, n_keypoints)
     source = {"kind": "ycbv", "root": str(root), "split": split,
               "videos": None if videos is None else sorted(set(videos))}
     settings = import_settings("ycbv", shard_size, n_keypoints, holefill, keypoints_dir)
-
-    def make_sample(frame, models, timer):
-        return frame_sample(frame, models, renderer, holefill, timer)
-
-    plan = ImportPlan(source, settings, library, scan.frames, make_sample, scan.notes)
-    summary = run_import(plan, out_dir, renderer, progress)
+    plan = ImportPlan(source, settings, library, scan.frames, partial(frame_sample, holefill=holefill), scan.notes)
+    summary = run_import(plan, out_dir, renderer, progress, workers, shard_index, num_shards)
     return dict(summary, videos=scan.videos)

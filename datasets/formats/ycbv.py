@@ -20,7 +20,10 @@ files (`kpgen.io.write_atomic`), in the release's types.
 
 from __future__ import annotations
 
+import os
 import re
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +53,7 @@ FACTOR_DEPTH = 10000  # depth PNG units per metre (0.1 mm), as every YCB-Video f
 FRAME_FILES = ("color.png", "depth.png", "label.png", "meta.mat")
 MODEL_FILES = ("textured.obj", "textured_simple.obj", "points.xyz")
 META_KEYS = ("poses", "cls_indexes", "intrinsic_matrix", "factor_depth")
+_MI_COMPRESSED = 15  # the MAT 5 data type of a zlib-compressed element
 _LINE = re.compile(r"(?:data/)?(?P<video>\d{4})/(?P<frame>\d{6})|data_syn/(?P<syn>\d{6})")
 
 
@@ -97,11 +101,13 @@ def frame_paths(root: Path, frame: FrameId) -> dict:
 def load_meta(path) -> Meta:
     """The checked content of one meta.mat (see `Meta`); a one-object file whose ``poses`` MATLAB
     saved as (3,4) is read as (3,4,1)."""
+    import io
+
     import scipy.io
 
     path = Path(path)
     try:
-        raw = scipy.io.loadmat(str(path), variable_names=list(META_KEYS))
+        raw = scipy.io.loadmat(io.BytesIO(_variables_only(path, META_KEYS)))
     except FileNotFoundError:
         raise InputError("no such meta.mat file", path) from None
     except Exception as error:  # scipy raises ValueError, TypeError, MatReadError, OSError, zlib.error
@@ -128,6 +134,69 @@ def load_meta(path) -> Meta:
                          path)
     return Meta(np.ascontiguousarray(poses.transpose(2, 0, 1)), ids.ravel().astype(np.int64), K,
                 float(factor.ravel()[0]))
+
+
+def _variables_only(path: Path, names) -> bytes:
+    """The MAT 5 file ``path`` cut to its header and its top-level variables ``names``, for
+    scipy to read: the others are passed over after a look at their first bytes (the release's
+    meta.mat keeps a 3.7 MB ``vertmap`` before ``poses``, whose header scipy would inflate
+    128 kB of). The whole file when it is no MAT 5 file (scipy then says what it is)."""
+    wanted = set(names)
+    with open(path, "rb") as handle:
+        header = handle.read(128)
+        if len(header) < 128 or header[124:126] not in (b"\x00\x01", b"\x01\x00"):
+            return header + handle.read()
+        endian = "<" if header[126:128] == b"IM" else ">"
+        kept, end = [header], os.fstat(handle.fileno()).st_size
+        while wanted:
+            tag = handle.read(8)
+            if len(tag) < 8:
+                break
+            mdtype, length = struct.unpack(endian + "II", tag)
+            start = handle.tell()
+            if start + length > end:
+                raise ValueError("Mat file appears to be truncated")
+            name = _variable_name(_matrix_head(handle, length, mdtype == _MI_COMPRESSED), endian)
+            if name in wanted:
+                wanted.discard(name)
+                handle.seek(start)
+                kept.append(tag + handle.read(length))
+            handle.seek(start + length)
+    return b"".join(kept)
+
+
+def _matrix_head(handle, length: int, compressed: bool, size: int = 256) -> bytes:
+    """The first ``size`` bytes of a top-level miMATRIX element after its tag, inflated when
+    ``compressed`` (that element then holds a compressed miMATRIX, tag and all)."""
+    if not compressed:
+        return handle.read(min(length, size))
+    inflate, head = zlib.decompressobj(), b""
+    while len(head) < size + 8 and length > 0:
+        chunk = handle.read(min(length, size))
+        if not chunk:
+            break
+        length -= len(chunk)
+        head += inflate.decompress(chunk, size + 8 - len(head))
+    return head[8:]
+
+
+def _variable_name(head: bytes, endian: str) -> str:
+    """The name in the first bytes of a miMATRIX: array flags, dimensions, then the name."""
+    position = 0
+    for _ in range(2):
+        position = _subelement(head, position, endian)[2]
+    start, length, _ = _subelement(head, position, endian)
+    return head[start:start + length].decode("latin-1")
+
+
+def _subelement(head: bytes, position: int, endian: str) -> tuple:
+    """(data start, data length, next position) of the MAT 5 data element at ``position``: a
+    small one (length and type in one word, data in the next four bytes) or a padded one."""
+    word = struct.unpack_from(endian + "I", head, position)[0]
+    if word >> 16:
+        return position + 4, word >> 16, position + 8
+    length = struct.unpack_from(endian + "I", head, position + 4)[0]
+    return position + 8, length, position + 8 + (length + 7) // 8 * 8
 
 
 def _numeric(value, key: str, path: Path) -> np.ndarray:
