@@ -28,9 +28,12 @@ def scenes():
 @click.option("--config", type=click.Path(path_type=Path), help="Scene settings (TOML); its keys override --preset's.")
 @click.option("--preset", help="Scene settings imitating a test set: lmo (physics piles, needs pybullet) or ycbv "
                                    "(objects staged on a table).")
+@click.option("--into", type=click.Path(path_type=Path),
+              help="An imported real dataset (shards from-ycbv, from-bop, from-linemod): render the objects into its "
+                   "frames, on their support plane, composited by depth.")
 @click.option("--gl", default="egl", show_default=True, type=click.Choice(["egl", "osmesa"]))
 def generate_command(library, out, num_scenes, shard_size, workers, shard_index, num_shards, seed, config, preset,
-                     gl):
+                     into, gl):
     """Render random scenes with exact ground truth into HDF5 shards (resumable)."""
     from tqdm import tqdm
 
@@ -40,7 +43,8 @@ def generate_command(library, out, num_scenes, shard_size, workers, shard_index,
     from kpgen.io import prepare_output_dir
 
     base = preset_settings(preset) if preset else {}
-    settings = settings_from_dict({**base, **read_config(config)}, config or (f"preset {preset}" if preset else "defaults"))
+    values = {**base, **read_config(config), **({"into": str(into.resolve())} if into else {})}
+    settings = settings_from_dict(values, config or (f"preset {preset}" if preset else "defaults"))
     prepare_output_dir(out)
     job = Job(library=library, out=out, num_scenes=num_scenes, settings=settings, seed=seed,
               shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, workers=workers, gl=gl)

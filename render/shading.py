@@ -96,7 +96,7 @@ def shade(albedo, surface: Surfels, lights, ambient: Ambient, instance=None, sur
         return out
     n, p = surface.normals, surface.points
     v = -p / np.sqrt(dot(p, p))
-    base = srgb_to_linear(albedo[rows, cols]).T
+    base = np.ascontiguousarray(srgb_to_linear(albedo[rows, cols]).T)
     rough, metal, spec = _material_maps(instance, surfaces, rows, cols)
     reflection = _Reflection(0.08 * spec * (1 - metal) + base * metal, 2 * spec * (1 - metal) + metal, rough)
     diffuse_colour = base * (1 - metal)
@@ -111,6 +111,22 @@ def shade(albedo, surface: Surfels, lights, ambient: Ambient, instance=None, sur
     radiance += surroundings if occlusion is None else surroundings * occlusion[rows, cols]
     out[rows, cols] = radiance.T
     return out
+
+
+def relative_lighting(surface: Surfels, lights, level: float, visibility=(), occlusion=None) -> np.ndarray:
+    """(3,N) float32: the diffuse light each ``surface`` pixel receives over what it would
+    without shadows and occlusion, (level x occlusion + sum of light x n.l x visibility) /
+    (level + sum of light x n.l). For darkening a photograph by what is rendered into it."""
+    rows, cols = surface.rows, surface.cols
+    ambient = np.float32(level) * (1.0 if occlusion is None else occlusion[rows, cols])
+    received = np.zeros((3, len(rows)), dtype=np.float32) + ambient
+    full = np.zeros((3, len(rows)), dtype=np.float32) + np.float32(level)
+    for index, light in enumerate(lights):
+        l, strength = _incident(light, surface.points)
+        direct = np.clip(dot(surface.normals, l), 0.0, 1.0) * strength * np.float32(light.color)[:, None]
+        full += direct
+        received += direct * (visibility[index][rows, cols] if len(visibility) else 1.0)
+    return received / np.maximum(full, 1e-6)
 
 
 def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -7,27 +7,25 @@ process on any machine can make any shard, and ``--shard-index i --num-shards n`
 locks: one on the manifest, and one per shard that the process making it holds (so processes
 started on one folder with the same settings share the work, each shard made once). A shard
 is listed only once it is complete; running the same command again skips listed shards and
-remakes the rest, byte for byte.
+remakes the rest, byte for byte. The shard machinery (claims, worker pool, writing in order)
+is `kpgen.datasets.store.batch`, which the imports share.
 """
 
-import fcntl
 import os
-from collections import deque
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from kpgen.datasets.library import library_records, read_library, select_object
-from kpgen.datasets.store.shards import (FORMAT, FORMAT_VERSION, MANIFEST, ShardWriter, locked_manifest, shard_name,
-                                         write_manifest)
+from kpgen.datasets.library import library_records, read_library, select_objects
+from kpgen.datasets.store.batch import ShardTask, Workers, check_share, listed_shards, make_shards, share
+from kpgen.datasets.store.shards import FORMAT, FORMAT_VERSION, MANIFEST, locked_manifest, write_manifest
+from kpgen.datasets.synth.into import RealFrames, render_into
 from kpgen.datasets.synth.scene import make_assets, render_sample
 from kpgen.datasets.synth.settings import SceneSettings, settings_dict
 from kpgen.errors import InputError
 from kpgen.render.renderer import shared_renderer
-from kpgen.signals import raise_pending_stop
-from kpgen.workers import WorkerPool
 
 
 @dataclass(frozen=True)
@@ -91,66 +89,15 @@ def open_dataset(job: Job, notify=None) -> tuple:
             _check_same_dataset(manifest, dataset_header(job, None), job.out)
         (job.out / (MANIFEST + ".tmp")).unlink(missing_ok=True)  # left by a job killed mid-write
         objects = library_records(read_library(job.library), job.n_keypoints, cache_dir=job.out / "keypoints",
-                                  notify=notify, select_all=partial(library_keypoints, job))
+                                  notify=notify, select_all=partial(select_objects, n_keypoints=job.n_keypoints,
+                                                                    gl=job.gl, cache_dir=job.out / "keypoints",
+                                                                    workers=job.workers))
         header = dataset_header(job, [record.to_json() for record in objects])
         if manifest is None:
             write_manifest(job.out, dict(header, shards=[]))
             return objects, set()
         _check_same_dataset(manifest, header, job.out)
         return objects, listed_shards(job.out, manifest)
-
-
-def library_keypoints(job: Job, objects: list) -> list:
-    """The `select_object` results of ``objects`` (cached in the dataset's ``keypoints/``), in
-    order: one after another in this process with one worker, else one object per task in a
-    pool of up to ``job.workers`` processes, each with a GL context of its own."""
-    cache_dir = job.out / "keypoints"
-    if job.workers <= 1:
-        renderer = shared_renderer(job.gl)
-        return [select_object(obj, job.n_keypoints, renderer, cache_dir) for obj in objects]
-    with WorkerPool(min(job.workers, len(objects)), _start_selector, (job.gl,)) as pool:
-        futures = [pool.submit(_select_in_worker, obj, job.n_keypoints, job.gl, cache_dir) for obj in objects]
-        results = []
-        for future in futures:
-            results.append(future.result())
-            raise_pending_stop()
-        return results
-
-
-def listed_shards(out: Path, manifest: dict) -> set:
-    return {s["file"] for s in manifest["shards"] if (out / s["file"]).is_file()}
-
-
-def list_shard(out: Path, entry: dict):
-    with locked_manifest(out) as manifest:
-        shards = [s for s in manifest["shards"] if s["file"] != entry["file"]] + [entry]
-        write_manifest(out, dict(manifest, shards=shards))
-
-
-class ShardClaims:
-    """Which process makes which shard, for processes that share a dataset folder.
-
-    Shard ``k`` is claimed by a lock on byte ``k`` of ``claims.lock`` (``fcntl`` record
-    locks, which the kernel drops when the holder dies, also on NFS). Record locks belong to
-    the process and vanish when it closes any handle of the file, so one handle is kept open.
-    """
-
-    def __init__(self, out: Path):
-        self._file = open(out / "claims.lock", "a+b")
-
-    def claim(self, k: int) -> bool:
-        """True when this process now holds shard ``k``; False when another one does."""
-        try:
-            fcntl.lockf(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB, 1, k)
-        except OSError:
-            return False
-        return True
-
-    def release(self, k: int):
-        fcntl.lockf(self._file, fcntl.LOCK_UN, 1, k)
-
-    def close(self):
-        self._file.close()
 
 
 # -- making samples, in this process or in workers ------------------------------------------
@@ -165,23 +112,15 @@ def _start_worker(objects: list, settings: SceneSettings, seed: int, gl: str, th
     if threads:
         os.environ["LP_NUM_THREADS"] = str(threads)
     models = {record.id: record.model() for record in objects}
-    _context = (shared_renderer(gl), make_assets(models, settings, seed), settings)
+    real = RealFrames(settings.into, {r.id: r.name for r in objects}, settings.into_objects) if settings.into else None
+    _context = (shared_renderer(gl), make_assets(models, settings, seed), settings, seed, real)
 
 
-def _start_selector(gl: str):
-    """Set up a keypoint-selection worker: one software-rasteriser thread (the workers share
-    the cores) and the process's renderer, loaded before its first object."""
-    os.environ["LP_NUM_THREADS"] = "1"
-    shared_renderer(gl)
-
-
-def _select_in_worker(obj, n_keypoints: int, gl: str, cache_dir: Path) -> tuple:
-    return select_object(obj, n_keypoints, shared_renderer(gl), cache_dir)
-
-
-def _make_sample(seed: int):
-    renderer, assets, settings = _context
-    return render_sample(renderer, assets, settings, seed)
+def _make_sample(index: int):
+    renderer, assets, settings, seed, real = _context
+    if real:
+        return render_into(renderer, assets, settings, real, sample_seed(seed, index))
+    return render_sample(renderer, assets, settings, sample_seed(seed, index))
 
 
 def generate(job: Job, progress=None, notify=None) -> dict:
@@ -192,81 +131,15 @@ def generate(job: Job, progress=None, notify=None) -> dict:
     """
     if job.num_scenes < 1 or job.shard_size < 1:
         raise InputError("--num-scenes and --shard-size must be at least 1")
-    if not 0 <= job.shard_index < job.num_shards:
-        raise InputError(f"--shard-index must lie in 0..{job.num_shards - 1}")
+    check_share(job.workers, job.shard_index, job.num_shards)
     objects, done = open_dataset(job, notify)
-    todo = [s for s in shard_plan(job.num_scenes, job.shard_size)
-            if s[0] % job.num_shards == job.shard_index and shard_name(s[0]) not in done]
-    claims = ShardClaims(job.out)
-    try:
-        made = _run_shards(job, objects, todo, claims, progress) if todo else []
-    finally:
-        claims.close()
-    counts = dict((k, count) for k, _, count in todo)
-    return {"shards_made": len(made), "shards_already_done": len(done),
-            "shards_made_elsewhere": len(todo) - len(made), "scenes_made": sum(counts[k] for k in made)}
-
-
-def _claimed(job: Job, todo: list, claims: ShardClaims):
-    """(shard, position, seed) of every sample of the shards of ``todo`` that this process
-    claims, shard by shard, as they are asked for; shards that another process holds or
-    has finished meanwhile are passed over."""
-    for k, start, count in todo:
-        if not claims.claim(k):
-            continue
-        with locked_manifest(job.out) as manifest:
-            finished = shard_name(k) in listed_shards(job.out, manifest)
-        if finished:
-            claims.release(k)
-            continue
-        for position in range(count):
-            yield k, position, sample_seed(job.seed, start + position)
-
-
-def _run_shards(job: Job, objects: list, todo: list, claims: ShardClaims, progress) -> list:
-    """Make the claimable shards of ``todo``; the indices of those made."""
     _, width, height = job.settings.camera()
-    counts = {k: count for k, _, count in todo}
-    seeds = _claimed(job, todo, claims)
-    if job.workers <= 1:
-        _start_worker(objects, job.settings, job.seed, job.gl)
-        samples = ((item, _make_sample(item[2])) for item in seeds)
-        return _write_in_order(job, samples, counts, claims, width, height, progress)
-    with WorkerPool(job.workers, _start_worker, (objects, job.settings, job.seed, job.gl, 1)) as pool:
-        window = deque()
-
-        def results():
-            for item in seeds:
-                window.append((item, pool.submit(_make_sample, item[2])))
-                if len(window) >= 3 * job.workers:
-                    item, future = window.popleft()
-                    yield item, future.result()
-            while window:
-                item, future = window.popleft()
-                yield item, future.result()
-
-        return _write_in_order(job, results(), counts, claims, width, height, progress)
-
-
-def _write_in_order(job, samples, counts, claims, width, height, progress) -> list:
-    """Stream (item, sample) pairs, in shard order, into their shards; list each shard when
-    complete and release its claim; the indices of the shards listed."""
-    writer, made = None, []
-    try:
-        for (k, position, _), sample in samples:
-            if position == 0:
-                writer = ShardWriter(job.out / shard_name(k), counts[k], height, width,
-                                     job.settings.max_instances)
-            writer.write(position, sample)
-            raise_pending_stop()
-            if progress:
-                progress(1)
-            if position == counts[k] - 1:
-                list_shard(job.out, writer.close())
-                writer = None
-                claims.release(k)
-                made.append(k)
-    finally:
-        if writer is not None:  # the stream broke off mid-shard: leave no partial shard
-            writer.abort()
-    return made
+    tasks = [ShardTask(k, range(start, start + count), height, width, job.settings.max_instances)
+             for k, start, count in shard_plan(job.num_scenes, job.shard_size)]
+    todo = share(tasks, job.shard_index, job.num_shards, done)
+    local = (objects, job.settings, job.seed, job.gl)
+    workers = Workers(job.workers, _start_worker, (*local, 1), local)
+    made = make_shards(job.out, todo, workers, _make_sample, progress and (lambda: progress(1)))
+    return {"shards_made": len(made), "shards_already_done": len(done),
+            "shards_made_elsewhere": len(todo) - len(made),
+            "scenes_made": sum(len(task.items) for task in todo if task.index in made)}

@@ -128,6 +128,16 @@ def sample_look(assets, settings, scene, models, rng) -> Look:
                 exposure)
 
 
+def shadow_maps(renderer, settings, instances, look: Look, surface, shape: tuple, rng, timer) -> list:
+    """One (H,W) visibility map of each of the look's lights over ``surface`` (`Surfels` of an
+    image of ``shape``) cast by ``instances``; none when ``settings.shadows`` is off."""
+    if not (settings.shadows and look.lights):
+        return []
+    with timer("shadows"):
+        return [shadow_visibility(renderer, instances, light, surface, shape, softness, rng)
+                for light, softness in zip(look.lights, look.softness)]
+
+
 def photograph(renderer, settings, instances, rendered, K, look: Look, photo, rng, timer=None) -> np.ndarray:
     """(H,W,3) uint8 picture of ``instances`` ((model, pose) as rendered) from their unlit
     render ``rendered`` (a `RenderResult`) with K (3,3), and ``look``; ``photo`` (H,W,3) uint8 sRGB is the
@@ -136,11 +146,7 @@ def photograph(renderer, settings, instances, rendered, K, look: Look, photo, rn
     depth = rendered.depth
     with timer("shading"):
         surface = surfels(depth, K)
-    visibility = []
-    if settings.shadows and look.lights:
-        with timer("shadows"):
-            visibility = [shadow_visibility(renderer, instances, light, surface, depth.shape, softness, rng)
-                          for light, softness in zip(look.lights, look.softness)]
+    visibility = shadow_maps(renderer, settings, instances, look, surface, depth.shape, rng, timer)
     occlusion = None
     if settings.ambient_occlusion > 0:
         with timer("occlusion"):

@@ -199,9 +199,9 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) 
     if not settings.repeats:
         count = min(count, len(ids))
     chosen = [int(i) for i in rng.choice(ids, size=count, replace=settings.repeats)]
-    distractors = _drawn_distractors(assets, settings.distractors, rng)
+    distractors = drawn_distractors(assets, settings.distractors, rng)
     if settings.placement == "physics":
-        occluders = _drawn_distractors(assets, settings.occluders, rng)
+        occluders = drawn_distractors(assets, settings.occluders, rng)
         distractors += occluders
     models = [assets.objects[i] for i in chosen] + distractors
     table = None
@@ -218,7 +218,7 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) 
     return Scene(objects, others, K, width, height, None if table is None else table[1])
 
 
-def _drawn_distractors(assets: SceneAssets, counts: tuple, rng) -> list:
+def drawn_distractors(assets: SceneAssets, counts: tuple, rng) -> list:
     """Models of a number in ``counts`` (low, high) of distractors drawn from the pool."""
     count = int(rng.integers(counts[0], counts[1] + 1))
     return [assets.distractor(int(i)) for i in rng.integers(0, DISTRACTORS, count)]

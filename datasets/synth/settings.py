@@ -3,6 +3,7 @@ and checked, with one line naming the file and the key for a bad value (docs/dat
 "Scene settings")."""
 
 import tomllib
+from functools import lru_cache
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -22,6 +23,8 @@ INTRINSICS = {
 }
 PLACEMENTS = ("table", "floating", "physics")
 ENVIRONMENTS = ("rooms", "uniform")
+INTO_OBJECTS = ("background", "labelled")
+REAL_INSTANCES = 16  # annotated instances a real frame may bring with into_objects = "labelled"
 TABLES = ("materials", "patterns")
 ARRANGEMENTS = ("scatter", "staged")
 
@@ -45,6 +48,10 @@ class SceneSettings:
     turns GGX reflection on, with ``roughness`` drawn per object and ``metallic_share`` of
     them metal (a mesh's own material wins); lights of ``light_temperature_k``; ``colour_camera``
     a `CameraModel` preset ("kinect", "ideal") or a camera TOML file.
+
+    ``into`` an imported real dataset whose frames the objects are rendered into (its camera
+    replaces ``intrinsics``), its annotated objects ``into_objects`` "background" or
+    "labelled" (`kpgen.datasets.synth.into`).
     """
 
     placement: str = "table"
@@ -72,12 +79,16 @@ class SceneSettings:
     roughness: tuple = (0.25, 0.9)
     metallic_share: float = 0.1
     colour_camera: str = "kinect"
+    into: str = ""
+    into_objects: str = "background"
     sensor: str = "structured_light"
     holefill: str = HOLEFILL_DEFAULT
     max_depth_m: float = 3.0
 
     def camera(self):
-        """(K (3,3), width, height)."""
+        """(K (3,3), width, height): the real frames' with ``into``, else ``intrinsics``."""
+        if self.into:
+            return real_camera(self.into)
         values = INTRINSICS.get(self.intrinsics) if isinstance(self.intrinsics, str) else self.intrinsics
         if values is None or len(values) != 6:
             raise InputError(f"intrinsics must be one of {', '.join(INTRINSICS)} or [fx, fy, cx, cy, width, height]")
@@ -86,7 +97,8 @@ class SceneSettings:
 
     @property
     def max_instances(self) -> int:
-        return int(self.objects_per_scene[1])
+        real = REAL_INSTANCES if self.into and self.into_objects == "labelled" else 0
+        return int(self.objects_per_scene[1]) + real
 
 
 def _kind(name: str, default) -> str:
@@ -207,6 +219,11 @@ def check_settings(settings: SceneSettings, source="config"):
         value = getattr(settings, name)
         if value not in names and not Path(value).is_dir():
             raise InputError(f"{name} {value!r} is neither one of {', '.join(names)} nor a folder", source)
+    if settings.into_objects not in INTO_OBJECTS:
+        raise InputError(f"into_objects {settings.into_objects!r} is not one of {', '.join(INTO_OBJECTS)}", source)
+    if settings.into and settings.placement == "physics":
+        raise InputError("into (objects rendered into real frames) stands them on the frames' support plane: "
+                         "use placement = 'table'", source)
     if settings.backgrounds and not Path(settings.backgrounds).is_dir():
         raise InputError(f"backgrounds {settings.backgrounds!r} is not a folder", source)
     if settings.holefill not in HOLEFILL_METHODS:
@@ -218,9 +235,35 @@ def check_settings(settings: SceneSettings, source="config"):
         if not (fx > 0 and fy > 0 and 0 < width <= 8192 and 0 < height <= 8192):
             raise InputError("intrinsics [fx, fy, cx, cy, width, height] need fx, fy > 0 and a width and height "
                              "of 1..8192 pixels", source)
+    if settings.into:
+        real_camera(settings.into)
     settings.camera()
     sensor_model(settings.sensor, source)
     camera_model(settings.colour_camera, source)
+
+
+def open_real(folder):
+    """The imported real dataset ``folder`` (a `Dataset`); `InputError` when it is not a kpgen
+    dataset or holds no frames."""
+    from kpgen.datasets.store.shards import Dataset
+
+    path = Path(folder)
+    if not (path / "manifest.json").is_file():
+        raise InputError("into: not a kpgen dataset (no manifest.json); import real frames with kpgen shards "
+                         "from-ycbv, from-bop or from-linemod first", path)
+    dataset = Dataset(path)
+    if not len(dataset):
+        raise InputError("into: the dataset holds no frames", path)
+    return dataset
+
+
+@lru_cache(maxsize=4)
+def real_camera(folder: str) -> tuple:
+    """(K (3,3), width, height) of the first frame of the real dataset ``folder`` (its frames
+    share one camera)."""
+    first = open_real(folder).read(0, skip=("rgb", "depth_filled", "instance"))
+    height, width = first.depth.shape
+    return first.K.astype(np.float64), int(width), int(height)
 
 
 def settings_dict(settings: SceneSettings) -> dict:
