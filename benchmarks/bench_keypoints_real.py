@@ -11,6 +11,8 @@
 * ``kpgen-camera``: ``kpgen select -n 8`` modelling the real camera without looking at the test
   frames: the dataset's focal length, distances of a table-top Kinect (0.6-1.3 m), and
   photometric degradation (blur 0.8 px, noise 3 levels, exposure 0.7-1.3, JPEG 80).
+* ``kpgen-photographic``: ``kpgen select -n 8 --photographic``, views made like the scenes'
+  pictures (lights with shadows, materials, a room, the fitted camera).
 
 Frames: LM-O scene 2 frame 3 (the one LM-O frame here with its depth: 1 instance of each of
 the three objects) and the five ``ycbv_mini`` frames (20 instances of four objects). Too few
@@ -35,7 +37,7 @@ YCBV_OBJECTS = {1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_bo
 FOCAL_PX = {"lmo": 572.4, "ycbv": 1066.8}  # the datasets' fx
 CAMERA_OPTIONS = ["--distance-m", "0.6", "1.3", "--blur-px", "0.8", "--noise", "3", "--exposure", "0.7", "1.3",
                   "--jpeg-quality", "80"]
-SETS = ("official", "kpgen", "kpgen-camera")
+SETS = ("official", "kpgen", "kpgen-camera", "kpgen-photographic")
 KPGEN = [str(Path(sys.executable).parent / "kpgen")]
 
 
@@ -66,7 +68,9 @@ def keypoint_sets(dataset: str, objects: dict, meshes: dict, root: Path) -> dict
                  "--out", str(official)])
         camera = CAMERA_OPTIONS + ["--focal-px", str(FOCAL_PX[dataset])]
         sets[obj_id] = {"official": official, "kpgen": select(mesh, file_name, root / "kpgen", []),
-                        "kpgen-camera": select(mesh, file_name, root / "kpgen-camera", camera)}
+                        "kpgen-camera": select(mesh, file_name, root / "kpgen-camera", camera),
+                        "kpgen-photographic": select(mesh, file_name, root / "kpgen-photographic",
+                                                     ["--photographic"])}
     return sets
 
 
@@ -118,7 +122,7 @@ def main():
     for s in SETS + ("plain FPS",):
         print(f"  {s:<13} {share[s]:.3f}  ({totals[s][1]}/{totals[s][0]})")
     print(f"  {'chance':<13} {chance:.3f}")
-    ratios = {s: round(share[s] / share["official"], 3) for s in ("kpgen", "kpgen-camera", "plain FPS")}
+    ratios = {s: round(share[s] / share["official"], 3) for s in SETS[1:] + ("plain FPS",)}
     print(f"ratio to official: " + ", ".join(f"{s} {r:.2f}x" for s, r in ratios.items()) + " (goal 1.2x)")
     print(json.dumps({"benchmark": "keypoints_real", "radius_px": 3, "baseline": "official", "share": share,
                       "chance": chance, "ratio_to_official": ratios, "totals": totals, "objects": results}))
