@@ -98,8 +98,10 @@ def shade(albedo, surface: Surfels, lights, ambient: Ambient, instance=None, sur
     v = -p / np.sqrt(dot(p, p))
     base = np.ascontiguousarray(srgb_to_linear(albedo[rows, cols]).T)
     rough, metal, spec = _material_maps(instance, surfaces, rows, cols)
-    reflection = _Reflection(0.08 * spec * (1 - metal) + base * metal, 2 * spec * (1 - metal) + metal, rough)
     diffuse_colour = base * (1 - metal)
+    # with neither specular nor metal anywhere, reflection is Lambert's alone (the same figures, faster)
+    reflection = None if not (spec.any() or metal.any()) else _Reflection(
+        0.08 * spec * (1 - metal) + base * metal, 2 * spec * (1 - metal) + metal, rough)
     nv = np.clip(dot(n, v), 1e-4, 1.0)
     radiance = np.zeros_like(base)
     for index, light in enumerate(lights):
@@ -171,8 +173,11 @@ class _Reflection:
     roughness: np.ndarray
 
 
-def _direct(n, v, l, nv, diffuse_colour, reflection: _Reflection) -> np.ndarray:
-    """(3,N) reflected radiance per unit light strength: (diffuse + GGX specular) x n.l."""
+def _direct(n, v, l, nv, diffuse_colour, reflection: _Reflection | None) -> np.ndarray:
+    """(3,N) reflected radiance per unit light strength: (diffuse + GGX specular) x n.l; the
+    diffuse term alone when ``reflection`` is None."""
+    if reflection is None:
+        return diffuse_colour * np.clip(dot(n, l), 0.0, 1.0)
     rough = reflection.roughness
     h = l + v
     h /= np.maximum(np.sqrt(dot(h, h)), 1e-9)
@@ -189,9 +194,13 @@ def _direct(n, v, l, nv, diffuse_colour, reflection: _Reflection) -> np.ndarray:
     return ((1 - fresnel) * diffuse_colour + specular_term) * nl
 
 
-def _environment(ambient: Ambient, n, v, nv, diffuse_colour, reflection: _Reflection) -> np.ndarray:
+def _environment(ambient: Ambient, n, v, nv, diffuse_colour, reflection: _Reflection | None) -> np.ndarray:
     """(3,N) radiance reflected from the environment: diffuse irradiance plus prefiltered
-    specular (split-sum, with Karis' analytic fit of the GGX reflectance)."""
+    specular (split-sum, with Karis' analytic fit of the GGX reflectance); the diffuse part
+    alone when ``reflection`` is None."""
+    if reflection is None:
+        light = 1.0 if ambient.env is None else irradiance(ambient.env, rotate(ambient.rotation, n))
+        return diffuse_colour * light * np.float32(ambient.level)
     rough = reflection.roughness
     a, b = _reflectance_fit(rough, nv)
     specular_weight = reflection.f0 * a + reflection.grazing * b

@@ -326,3 +326,16 @@ def test_select_photographic_writes_keypoints_of_a_colourless_mesh(tmp_path):
     assert result.exit_code == 0, result.output
     assert "on photographic" in result.output
     assert np.loadtxt(tmp_path / "out" / "block_4_kps.txt").shape == (4, 3)
+
+
+def test_lambert_only_surfaces_give_the_general_model_figures(renderer):
+    sphere = model_from_trimesh(trimesh.creation.icosphere(3, radius=0.2), "sphere")
+    instances = [(_plane(), _pose([0, 0, 1.2], FACING)), (sphere, _pose([0.1, 0, 1.0]))]
+    result = renderer.render(instances, K, W, H)
+    env = make_environment(_equirect(lambda d: np.stack([1 + d[2], 1 - d[0], 0.5 + 0 * d[1]], axis=-1))[0])
+    lights = [Light("directional", (0.3, 0.2, 1.0)), Light("point", (-0.3, -0.2, 0.4), (1.0, 0.8, 0.6), 0.5)]
+    ambient = Ambient(0.4, env, np.eye(3))
+    colour = np.full_like(result.rgb, 150)
+    lambert = shade(colour, surfels(result.depth, K), lights, ambient, result.instance, [Surface(0.6, 0.0, 0.0)] * 2)
+    barely = shade(colour, surfels(result.depth, K), lights, ambient, result.instance, [Surface(0.6, 0.0, 1e-9)] * 2)
+    np.testing.assert_allclose(lambert, barely, atol=1e-6)
