@@ -8,6 +8,7 @@ when writing fails. A failure is an `InputError` naming the file and the operati
 reason.
 """
 
+import dataclasses
 import json
 import math
 import numbers
@@ -16,6 +17,7 @@ import re
 import shutil
 import sys
 import tempfile
+import tomllib
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -173,6 +175,35 @@ def toml_value(value) -> str:
     if isinstance(value, str):
         return json.dumps(value)  # a JSON string is a TOML basic string
     return "[" + ", ".join(toml_value(v) for v in value) + "]"
+
+
+def table_toml(name: str, model) -> str:
+    """Every field of the dataclass ``model`` as a TOML ``[name]`` table (text)."""
+    lines = [f"[{name}]"] + [f"{item.name} = {toml_value(getattr(model, item.name))}"
+                             for item in dataclasses.fields(model)]
+    return "\n".join(lines) + "\n"
+
+
+def read_toml(path, what: str) -> dict:
+    """The document of the TOML file ``path``; `InputError` "cannot read {what} file (why)"
+    naming it when it is missing, unreadable or not TOML."""
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        reason = error.strerror if isinstance(error, OSError) and error.strerror else error
+        raise InputError(f"cannot read {what} file ({reason})", path) from None
+
+
+def check_real(name, value, low=None, high=None, low_open=False, high_open=False, inf=False) -> None:
+    """Raise ValueError naming ``name`` unless ``value`` is a real number (finite unless ``inf``)
+    within ``low``..``high`` (either end open where asked)."""
+    is_number = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not is_number or math.isnan(value) or (math.isinf(value) and not inf):
+        raise ValueError(f"{name} must be a {'' if inf else 'finite '}number, got {value!r}")
+    if low is not None and (value <= low if low_open else value < low):
+        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value!r}")
+    if high is not None and (value >= high if high_open else value > high):
+        raise ValueError(f"{name} must be {'<' if high_open else '<='} {high}, got {value!r}")
 
 
 

@@ -17,9 +17,7 @@ import dataclasses
 import functools
 import math
 import numbers
-import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,7 +25,7 @@ import scipy.special
 
 from kpgen.degrade import jpeg_roundtrip
 from kpgen.errors import InputError
-from kpgen.io import toml_value
+from kpgen.io import check_real, read_toml, table_toml
 from kpgen.render.environment import srgb_decode, srgb_encode
 
 __all__ = [
@@ -148,13 +146,13 @@ class CameraModel:
                               ("bayer", BAYER)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
-        _check_real("exposure_ev", self.exposure_ev)
+        check_real("exposure_ev", self.exposure_ev)
         for name in ("exposure_spread_ev", "ae_limit_ev", "white_balance_spread", "noise_a", "noise_b"):
-            _check_real(name, getattr(self, name), low=0.0)
-        _check_real("ae_target", self.ae_target, low=0.0, high=1.0, low_open=True)
-        _check_real("ae_percentile", self.ae_percentile, low=0.0, high=100.0, low_open=True)
-        _check_real("vignetting", self.vignetting, low=0.0, high=1.0, high_open=True)
-        _check_real("tone_gamma", self.tone_gamma, low=0.2, high=5.0)
+            check_real(name, getattr(self, name), low=0.0)
+        check_real("ae_target", self.ae_target, low=0.0, high=1.0, low_open=True)
+        check_real("ae_percentile", self.ae_percentile, low=0.0, high=100.0, low_open=True)
+        check_real("vignetting", self.vignetting, low=0.0, high=1.0, high_open=True)
+        check_real("tone_gamma", self.tone_gamma, low=0.2, high=5.0)
         object.__setattr__(self, "defocus_radius_px", _range("defocus_radius_px", self.defocus_radius_px,
                                                              _MAX_RADIUS_PX))
         object.__setattr__(self, "motion_length_px", _range("motion_length_px", self.motion_length_px,
@@ -216,22 +214,12 @@ class CameraModel:
                 or self.motion_length_px[1] > 0 or self.has_noise or self.bayer != "off" or self.tone_gamma != 1)
 
 
-def _check_real(name, value, low=None, high=None, low_open=False, high_open=False) -> None:
-    """Raise ValueError unless ``value`` is a finite real number in range."""
-    if not isinstance(value, numbers.Real) or isinstance(value, bool) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if low is not None and (value <= low if low_open else value < low):
-        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value!r}")
-    if high is not None and (value >= high if high_open else value > high):
-        raise ValueError(f"{name} must be {'<' if high_open else '<='} {high}, got {value!r}")
-
-
 def _range(name, value, limit: float) -> tuple:
     """``(low, high)`` floats from a pair with ``0 <= low <= high <= limit``; ValueError otherwise."""
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
         raise ValueError(f"{name} must be a pair [low, high], got {value!r}")
     for end in value:
-        _check_real(name, end, low=0.0, high=limit)
+        check_real(name, end, low=0.0, high=limit)
     if value[0] > value[1]:
         raise ValueError(f"{name} must have low <= high, got {list(value)!r}")
     return float(value[0]), float(value[1])
@@ -247,9 +235,7 @@ def _quality_range(value) -> tuple:
 
 def camera_toml(model: CameraModel) -> str:
     """Every field of ``model`` as a TOML ``[camera]`` table (text), read back by `camera_from_toml`."""
-    lines = ["[camera]"] + [f"{item.name} = {toml_value(getattr(model, item.name))}"
-                            for item in dataclasses.fields(model)]
-    return "\n".join(lines) + "\n"
+    return table_toml("camera", model)
 
 
 def camera_from_toml(path) -> CameraModel:
@@ -257,11 +243,7 @@ def camera_from_toml(path) -> CameraModel:
     has no tables; fields left out keep the :meth:`CameraModel.kinect` defaults); `InputError`
     naming the file on an unreadable file, no ``[camera]`` table beside other tables, an
     unknown key or a bad value (the message names the key)."""
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
-        reason = error.strerror if isinstance(error, OSError) and error.strerror else error
-        raise InputError(f"cannot read camera file ({reason})", path) from None
+    doc = read_toml(path, "camera")
     if "camera" in doc:
         table = doc["camera"]
     elif any(isinstance(value, dict) for value in doc.values()):

@@ -15,9 +15,7 @@ import dataclasses
 import functools
 import math
 import numbers
-import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -25,7 +23,7 @@ import scipy.special
 
 from kpgen.datasets.synth.holefill import validated_depth
 from kpgen.errors import InputError
-from kpgen.io import toml_value
+from kpgen.io import check_real, read_toml, table_toml
 
 __all__ = [
     "KINDS",
@@ -146,12 +144,12 @@ class SensorModel:
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
         for name in ("sigma_base_m", "sigma_linear", "sigma_quadratic", "lateral_sigma_px"):
-            _check_real(name, getattr(self, name), low=0.0)
+            check_real(name, getattr(self, name), low=0.0)
         for name in ("baseline_m", "focal_px", "subpixel", "edge_threshold_m", "hole_size_px"):
-            _check_real(name, getattr(self, name), low=0.0, low_open=True)
-        _check_real("noise_clip_sigma", self.noise_clip_sigma, low=0.0, low_open=True, inf=True)
+            check_real(name, getattr(self, name), low=0.0, low_open=True)
+        check_real("noise_clip_sigma", self.noise_clip_sigma, low=0.0, low_open=True, inf=True)
         for name in ("edge_dropout", "flying_pixels", "hole_fraction"):
-            _check_real(name, getattr(self, name), low=0.0, high=1.0)
+            check_real(name, getattr(self, name), low=0.0, high=1.0)
         if not isinstance(self.disparity_quantization, (bool, np.bool_)):
             raise ValueError(
                 f"disparity_quantization must be a bool, got {self.disparity_quantization!r}"
@@ -159,8 +157,8 @@ class SensorModel:
         width = self.edge_width_px
         if not (isinstance(width, numbers.Integral) and not isinstance(width, bool) and width >= 0):
             raise ValueError(f"edge_width_px must be a whole number >= 0, got {width!r}")
-        _check_real("min_depth_m", self.min_depth_m, low=0.0)
-        _check_real("max_depth_m", self.max_depth_m, low=0.0, low_open=True, inf=True)
+        check_real("min_depth_m", self.min_depth_m, low=0.0)
+        check_real("max_depth_m", self.max_depth_m, low=0.0, low_open=True, inf=True)
         if not self.max_depth_m > self.min_depth_m:
             raise ValueError(
                 f"max_depth_m ({self.max_depth_m}) must be greater than min_depth_m "
@@ -242,22 +240,9 @@ class SensorModel:
         )
 
 
-def _check_real(name, value, low=None, high=None, low_open=False, inf=False) -> None:
-    """Raise ValueError unless ``value`` is a real number (finite unless ``inf``) in range."""
-    is_number = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if not is_number or math.isnan(value) or (math.isinf(value) and not inf):
-        raise ValueError(f"{name} must be a {'' if inf else 'finite '}number, got {value!r}")
-    if low is not None and (value <= low if low_open else value < low):
-        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value!r}")
-    if high is not None and value > high:
-        raise ValueError(f"{name} must be <= {high}, got {value!r}")
-
-
 def sensor_toml(model: SensorModel) -> str:
     """Every field of ``model`` as a TOML ``[sensor]`` table (text), read back by `sensor_from_toml`."""
-    lines = ["[sensor]"] + [f"{item.name} = {toml_value(getattr(model, item.name))}"
-                            for item in dataclasses.fields(model)]
-    return "\n".join(lines) + "\n"
+    return table_toml("sensor", model)
 
 
 def sensor_from_toml(path) -> SensorModel:
@@ -265,11 +250,7 @@ def sensor_from_toml(path) -> SensorModel:
     none, a ``[camera]`` table there left out; fields left out keep the structured-light
     defaults); `InputError` naming the file on an unreadable file, an unknown key or a bad
     value."""
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
-        reason = error.strerror if isinstance(error, OSError) and error.strerror else error
-        raise InputError(f"cannot read sensor file ({reason})", path) from None
+    doc = read_toml(path, "sensor")
     table = doc["sensor"] if "sensor" in doc else {key: value for key, value in doc.items() if key != "camera"}
     known = {item.name for item in dataclasses.fields(SensorModel)}
     unknown = sorted(set(table) - known) if isinstance(table, dict) else None
@@ -340,7 +321,7 @@ def noise_bound(z, model: SensorModel, k: float = 4.0) -> np.ndarray:
     Returns:
         ``float64`` array of ``z``'s shape, metres.
     """
-    _check_real("k", k, low=0.0)
+    check_real("k", k, low=0.0)
     return k * noise_std(z, model) + quantization_step(z, model) + _ROUNDING_M
 
 
