@@ -155,28 +155,12 @@ def sample_points(image: np.ndarray, cols: np.ndarray, rows: np.ndarray, border:
     return out.reshape(padded, -1)[:n]
 
 
-def camera_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(3,H*W) float32 unit directions (camera frame, OpenCV axes) through the pixel centres,
-    row by row."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
-    rays = np.stack([((u - K[0, 2]) / K[0, 0]).ravel(), ((v - K[1, 2]) / K[1, 1]).ravel(),
-                     np.ones(u.size, dtype=np.float32)])
-    return (rays / np.sqrt(rays[0] ** 2 + rays[1] ** 2 + 1)).astype(np.float32)
-
-
-def view_radiance(env: Environment, rotation: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H,W,3) float32: the environment as a pinhole camera (K, OpenCV axes) sees it;
-    ``rotation`` (3,3) turns camera-frame directions into the environment's frame."""
-    rays = np.asarray(rotation, dtype=np.float32) @ camera_rays(K, width, height)
-    return lookup(env.radiance, rays).T.reshape(height, width, 3)
-
-
 # -- spherical harmonics and prefiltering -------------------------------------------------------
 
 
-def _pixel_directions(h: int, w: int):
-    """((h,w,3) unit directions at an equirectangular image's pixel centres, (h,1) solid angle
-    per pixel, sr)."""
+def pixel_directions(h: int, w: int):
+    """((h,w,3) unit directions at an (h, w) equirectangular image's pixel centres, (h,1) solid
+    angle per pixel, sr)."""
     theta = (np.arange(h) + 0.5) / h * np.pi
     phi = (np.arange(w) + 0.5) / w * 2 * np.pi - np.pi
     st = np.sin(theta)[:, None]
@@ -186,7 +170,7 @@ def _pixel_directions(h: int, w: int):
 
 def _sphere_mean(image: np.ndarray) -> float:
     """The solid-angle weighted mean of an equirectangular image over the sphere (all channels)."""
-    _, area = _pixel_directions(*image.shape[:2])
+    _, area = pixel_directions(*image.shape[:2])
     return float((image.mean(axis=-1) * area).sum() / (4 * np.pi))
 
 
@@ -206,7 +190,7 @@ _BAND_WEIGHTS = np.array([1.0] + [2.0 / 3.0] * 3 + [0.25] * 5, dtype=np.float32)
 
 def _sh_coefficients(radiance: np.ndarray) -> np.ndarray:
     """(9,3) coefficients whose `_sh_basis` sum is irradiance / pi of ``radiance`` (h,w,3)."""
-    d, area = _pixel_directions(*radiance.shape[:2])
+    d, area = pixel_directions(*radiance.shape[:2])
     basis = _sh_basis(np.moveaxis(d, -1, 0)) * area.astype(np.float32)
     coefficients = np.einsum("khw,hwc->kc", basis, radiance)
     return (coefficients * _BAND_WEIGHTS[:, None]).astype(np.float32)

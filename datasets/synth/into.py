@@ -15,14 +15,15 @@ depth). The frame's own annotated objects keep their labels (``into_objects =
 background (``"background"``).
 """
 
+import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from kpgen.datasets.store.shards import Sample, depth_to_mm, mm_to_depth
 from kpgen.datasets.synth.camera import apply_camera, camera_model
 from kpgen.datasets.synth.holefill import fill_depth
 from kpgen.datasets.synth.photo import sample_look, shadow_maps
-from kpgen.datasets.synth.scene import Scene, drawn_distractors, visible_box
+from kpgen.datasets.synth.placement import resting_pose
+from kpgen.datasets.synth.scene import Scene, drawn_distractors, drawn_objects, visible_box
 from kpgen.datasets.synth.sensor import apply_sensor
 from kpgen.datasets.synth.settings import REAL_INSTANCES, open_real, sensor_model
 from kpgen.errors import InputError
@@ -92,10 +93,7 @@ def into_scene(assets, settings, real: RealFrames, rng):
                          f"surface the objects stand on)", real.dataset.folder)
     K = frame.K.astype(np.float64)
     height, width = frame.depth.shape
-    ids = sorted(assets.objects)
-    count = int(rng.integers(settings.objects_per_scene[0], settings.objects_per_scene[1] + 1))
-    chosen = [int(i) for i in rng.choice(ids, size=count if settings.repeats else min(count, len(ids)),
-                                         replace=settings.repeats)]
+    chosen = drawn_objects(assets, settings, rng)
     distractors = drawn_distractors(assets, settings.distractors, rng)
     models = [assets.objects[i] for i in chosen] + distractors
     poses = _on_plane(assets, models, plane, frame, K, rng)
@@ -108,8 +106,6 @@ def _on_plane(assets, models, plane: np.ndarray, frame: Sample, K: np.ndarray, r
     """Camera-frame poses of ``models`` resting on the plane (camera-from-plane (4,4)) at
     spots seen in ``frame`` away from its annotated objects and from each other; None for a
     model that finds no spot."""
-    import cv2
-
     height, width = frame.depth.shape
     taken = cv2.dilate((frame.instance > 0).astype(np.uint8), np.ones((2 * CLEARANCE_PX + 1,) * 2, np.uint8)) > 0
     real_depth = mm_to_depth(frame.depth_filled)
@@ -117,12 +113,7 @@ def _on_plane(assets, models, plane: np.ndarray, frame: Sample, K: np.ndarray, r
     plane_from_camera = np.linalg.inv(plane)
     outlines, poses = [], []
     for model in models:
-        transforms, probabilities = assets.stable_poses(model)
-        rest = int(rng.choice(len(transforms), p=probabilities))
-        yaw = rng.uniform(0, 2 * np.pi)
-        spin = to_homogeneous(Rotation.from_euler("z", yaw).as_matrix(), np.zeros(3))
-        outline, _ = assets.footprint(model, rest)
-        outline = outline @ spin[:2, :2].T
+        world, outline, _ = resting_pose(assets, model, rng)
         pose = None
         for _ in range(SPOT_TRIES):
             u, v = rng.uniform(0.1 * width, 0.9 * width), rng.uniform(0.2 * height, 0.95 * height)
@@ -135,7 +126,6 @@ def _on_plane(assets, models, plane: np.ndarray, frame: Sample, K: np.ndarray, r
             placed = outline + spot
             if all(outlines_apart(placed, other, 5e-3) for other in outlines):
                 outlines.append(placed)
-                world = spin @ transforms[rest]
                 world[:2, 3] += spot
                 pose = plane @ world
                 break
@@ -160,7 +150,8 @@ def render_into(renderer, assets, settings, real: RealFrames, seed: int, timer=N
     shows = (rendered.depth > 0) & ((real_depth <= 0) | (rendered.depth < real_depth + CONTACT_M))
     depth = np.where(shows, rendered.depth, real_depth).astype(np.float32)
     with timer("shading"):
-        rgb = _composite(renderer, settings, instances, rendered, depth, shows, frame, look, camera_rng, timer)
+        rgb = _composite(renderer, settings, instances, rendered, depth, real_depth, shows, frame, look, camera_rng,
+                         timer)
     with timer("sensor"):
         sensed = apply_sensor(depth, sensor_model(settings.sensor), sensor_rng, K)
         sensor = np.where(shows, sensed, mm_to_depth(frame.depth))
@@ -169,9 +160,11 @@ def render_into(renderer, assets, settings, real: RealFrames, seed: int, timer=N
     return _labelled(frame, real, scene, rendered.instance, shows, alone, rgb, sensor, filled, seed)
 
 
-def _composite(renderer, settings, instances, rendered, depth, shows, frame, look, rng, timer) -> np.ndarray:
+def _composite(renderer, settings, instances, rendered, depth, real_depth, shows, frame, look, rng,
+               timer) -> np.ndarray:
     """(H,W,3) uint8: the rendered objects shaded where they show, the real photo elsewhere
-    darkened by the objects' shadows and ambient occlusion."""
+    darkened by the objects' shadows and ambient occlusion; ``depth`` (H,W) m the composite,
+    ``real_depth`` the frame's filled depth."""
     K = frame.K.astype(np.float64)
     surface = surfels(depth, K)
     visibility = shadow_maps(renderer, settings, instances, look, surface, depth.shape, rng, timer)
@@ -180,7 +173,7 @@ def _composite(renderer, settings, instances, rendered, depth, shows, frame, loo
         with timer("occlusion"):
             radius, strength = settings.occlusion_radius_m, settings.ambient_occlusion
             occlusion = ambient_occlusion(depth, K, radius, strength)
-            before = ambient_occlusion(mm_to_depth(frame.depth_filled), K, radius, strength)
+            before = ambient_occlusion(real_depth, K, radius, strength)
             added = np.minimum(1.0, occlusion / np.maximum(before, 1e-3))  # what the objects add to the photo's own
     radiance = shade(rendered.rgb, surface, look.lights, look.ambient, rendered.instance, look.surfaces, visibility,
                      occlusion)

@@ -38,12 +38,7 @@ def table_layout(assets, models, settings, K, width, height, rng):
     """
     placed = []  # [model, world pose, footprint centre xy, footprint outline around it, height]
     for model in models:
-        transforms, probabilities = assets.stable_poses(model)
-        rest = int(rng.choice(len(transforms), p=probabilities))
-        yaw = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)).as_matrix()
-        world = to_homogeneous(yaw, np.zeros(3)) @ transforms[rest]
-        outline, tall = assets.footprint(model, rest)
-        outline = outline @ yaw[:2, :2].T
+        world, outline, tall = resting_pose(assets, model, rng)
         centre = (outline.max(axis=0) + outline.min(axis=0)) / 2
         placed.append([model, world, centre, outline - centre, tall])
     radii = np.array([np.linalg.norm(p[3], axis=1).max() for p in placed])
@@ -74,6 +69,17 @@ def table_layout(assets, models, settings, K, width, height, rng):
     poses = [None if o is None else camera @ p[1] for p, o in zip(placed, outlines)]
     table = assets.tables[int(rng.integers(len(assets.tables)))]
     return poses, (table, camera)
+
+
+def resting_pose(assets, model, rng) -> tuple:
+    """(world pose (4,4) resting ``model`` on z = 0 in one of its stable poses, drawn by their
+    probabilities, turned by a random yaw; its footprint outline (F,2) m about its origin;
+    its height there, m)."""
+    transforms, probabilities = assets.stable_poses(model)
+    rest = int(rng.choice(len(transforms), p=probabilities))
+    yaw = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)).as_matrix()
+    outline, tall = assets.footprint(model, rest)
+    return to_homogeneous(yaw, np.zeros(3)) @ transforms[rest], outline @ yaw[:2, :2].T, tall
 
 
 def _staging_aim(outlines: list, outline: np.ndarray, towards: np.ndarray, back: np.ndarray) -> np.ndarray:

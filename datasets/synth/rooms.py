@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from kpgen.datasets.synth.textures import procedural_image
-from kpgen.render.environment import make_environment, sample_points, srgb_to_linear
+from kpgen.render.environment import make_environment, pixel_directions, sample_points, srgb_to_linear
 
 _TEXTURE_PX = 256
 _METRES_PER_TEXTURE = {"floor": 1.6, "wall": 2.0, "ceiling": 2.0}
@@ -123,9 +123,6 @@ def _emitters(room: Room, hit: np.ndarray, axis: np.ndarray, rising: np.ndarray,
 def room_environment(room: Room):
     """The room seen from its origin as an `Environment` (for lighting)."""
     h, w = _ENVIRONMENT_SIZE
-    theta = (np.arange(h) + 0.5) / h * np.pi
-    phi = (np.arange(w) + 0.5) / w * 2 * np.pi - np.pi
-    st = np.sin(theta)[:, None]
-    d = np.stack(np.broadcast_arrays(st * np.cos(phi), st * np.sin(phi), np.cos(theta)[:, None]), axis=-1)
-    image = room_radiance(room, np.zeros(3), d.reshape(-1, 3).T).reshape(h, w, 3)
+    directions, _ = pixel_directions(h, w)
+    image = room_radiance(room, np.zeros(3), directions.reshape(-1, 3).T).reshape(h, w, 3)
     return make_environment(image)

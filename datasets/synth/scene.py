@@ -140,7 +140,7 @@ def _distractor(rng, index: int):
 
 
 def _table_images(tables: str, rng) -> list:
-    """(T,T,3) uint8 table tops: four of each procedural material, four patterns, or the photos
+    """(T,T,3) uint8 table tops: two of each procedural material, four patterns, or the photos
     of the folder ``tables``."""
     if tables == "materials":
         return [procedural_image(rng, 1024, 1024, kind) for kind in MATERIALS for _ in range(2)]
@@ -194,11 +194,8 @@ class Scene:
 def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) -> Scene:
     """Draw a scene layout; ``timer`` (a `StageTimer`) hears "physics", the settling."""
     K, width, height = settings.camera()
-    ids = sorted(assets.objects)
-    count = int(rng.integers(settings.objects_per_scene[0], settings.objects_per_scene[1] + 1))
-    if not settings.repeats:
-        count = min(count, len(ids))
-    chosen = [int(i) for i in rng.choice(ids, size=count, replace=settings.repeats)]
+    chosen = drawn_objects(assets, settings, rng)
+    count = len(chosen)
     distractors = drawn_distractors(assets, settings.distractors, rng)
     if settings.placement == "physics":
         occluders = drawn_distractors(assets, settings.occluders, rng)
@@ -216,6 +213,16 @@ def sample_scene(assets: SceneAssets, settings: SceneSettings, rng, timer=None) 
     objects = [(i, assets.objects[i], p) for i, p in zip(chosen, poses[:count]) if p is not None]
     others = [(m, p) for m, p in others if p is not None]
     return Scene(objects, others, K, width, height, None if table is None else table[1])
+
+
+def drawn_objects(assets: SceneAssets, settings: SceneSettings, rng) -> list:
+    """Library object ids of one scene: a number in ``objects_per_scene`` of them (at most the
+    library's size without ``repeats``), drawn with or without repeats."""
+    ids = sorted(assets.objects)
+    count = int(rng.integers(settings.objects_per_scene[0], settings.objects_per_scene[1] + 1))
+    if not settings.repeats:
+        count = min(count, len(ids))
+    return [int(i) for i in rng.choice(ids, size=count, replace=settings.repeats)]
 
 
 def drawn_distractors(assets: SceneAssets, counts: tuple, rng) -> list:
