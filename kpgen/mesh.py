@@ -83,30 +83,32 @@ class ObjectModel:
         offsets = np.cumsum([0] + [len(p.vertices) for p in self.parts[:-1]])
         return np.concatenate([p.faces + o for p, o in zip(self.parts, offsets)])
 
-    @property
+    # The box figures are read on every render (near and far planes, silhouette windows):
+    # computed once, read-only.
+    @cached_property
     def bbox_min(self) -> np.ndarray:
-        return self.vertices.min(axis=0)
+        return _read_only(self.vertices.min(axis=0))
 
-    @property
+    @cached_property
     def bbox_max(self) -> np.ndarray:
-        return self.vertices.max(axis=0)
+        return _read_only(self.vertices.max(axis=0))
 
-    @property
+    @cached_property
     def center(self) -> np.ndarray:
         """Bounding-box centre (3,), metres."""
-        return (self.bbox_min + self.bbox_max) / 2.0
+        return _read_only((self.bbox_min + self.bbox_max) / 2.0)
 
-    @property
+    @cached_property
     def radius(self) -> float:
         """Half the bounding-box diagonal, metres."""
         return float(np.linalg.norm(self.bbox_max - self.bbox_min) / 2.0)
 
-    @property
+    @cached_property
     def corners(self) -> np.ndarray:
         """The 8 bounding-box corners (8,3) in FFB6D order: x slowest, z fastest (000, 001, ...)."""
         lo, hi = self.bbox_min, self.bbox_max
         bits = (np.arange(8)[:, None] >> np.array([2, 1, 0])) & 1
-        return np.where(bits == 1, hi, lo)
+        return _read_only(np.where(bits == 1, hi, lo))
 
     @property
     def textured(self) -> bool:
@@ -594,3 +596,8 @@ def sample_surface(model: ObjectModel, count: int, rng) -> np.ndarray:
     r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
     a, b, c = (vertices[faces[chosen, i]] for i in range(3))
     return (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array

@@ -40,6 +40,14 @@ class Silhouette:
         extent = mask_extent(self.mask)
         return None if extent is None else tuple(v + o for v, o in zip(extent, (self.left, self.top) * 2))
 
+    def bop_figures(self, width: int, height: int) -> tuple:
+        """(in-image mask (H,W) bool, px_count_all, bbox_obj [x, y, w, h]) as the BOP toolkit
+        counts them: the count and box include the part outside the image, w = x_max - x_min,
+        and an empty silhouette's box is [-1, -1, -1, -1]."""
+        box = self.box()
+        bbox_obj = [-1, -1, -1, -1] if box is None else [box[0], box[1], box[2] - box[0], box[3] - box[1]]
+        return self.in_image(width, height), self.count, bbox_obj
+
 
 def _window(model, pose, K, width: int, height: int):
     """(lo, hi) pixel corners of the window that holds the silhouette, within the 3x canvas."""
@@ -52,34 +60,10 @@ def _window(model, pose, K, width: int, height: int):
 
 
 def silhouettes(renderer, instances, K: np.ndarray, width: int, height: int) -> list:
-    """`Silhouette` of each of ``instances`` ((model, 4x4 pose) pairs) rendered alone.
-
-    Instances whose windows lie inside the image and do not overlap cannot hide each
-    other, so they share one full-image render; the others get a window render each.
-    """
-    windows = [_window(m, p, K, width, height) for m, p in instances]
-    inside = [bool(np.all(lo >= 0) and hi[0] <= width and hi[1] <= height) for lo, hi in windows]
-    result = [None] * len(instances)
-    groups = []  # lists of indices whose windows are pairwise disjoint
-    for i in (i for i in range(len(instances)) if inside[i]):
-        for group in groups:
-            if all(_disjoint(windows[i], windows[j]) for j in group):
-                group.append(i)
-                break
-        else:
-            groups.append([i])
-    for group in groups:
-        ids, _ = renderer.render_masks([instances[i] for i in group], K, width, height)
-        for k, i in enumerate(group, start=1):
-            result[i] = Silhouette(ids == k, 0, 0)
-    for i in (i for i in range(len(instances)) if not inside[i]):
-        result[i] = silhouette(renderer, *instances[i], K, width, height)
-    return result
-
-
-def _disjoint(a, b) -> bool:
-    (alo, ahi), (blo, bhi) = a, b
-    return bool(np.any(ahi <= blo) or np.any(bhi <= alo))
+    """`Silhouette` of each of ``instances`` ((model, 4x4 pose) pairs) rendered alone, each in
+    its own window: a render's cost grows with its pixels, so one window per instance is
+    cheaper than whole images shared by instances that cannot hide each other."""
+    return [silhouette(renderer, model, pose, K, width, height) for model, pose in instances]
 
 
 def silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width: int, height: int) -> Silhouette:
@@ -99,7 +83,4 @@ def rendered_silhouette(renderer, model, pose: np.ndarray, K: np.ndarray, width:
     """(in-image mask (H,W) bool, px_count_all, bbox_obj) of ``model`` rendered alone at
     ``pose`` (4,4) metres; as the BOP toolkit, px_count_all and bbox_obj include the part
     outside the image."""
-    shape = silhouette(renderer, model, pose, np.asarray(K, dtype=np.float64), width, height)
-    box = shape.box()
-    bbox_obj = [-1, -1, -1, -1] if box is None else [box[0], box[1], box[2] - box[0], box[3] - box[1]]
-    return shape.in_image(width, height), shape.count, bbox_obj
+    return silhouette(renderer, model, pose, np.asarray(K, dtype=np.float64), width, height).bop_figures(width, height)
