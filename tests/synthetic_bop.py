@@ -1,5 +1,7 @@
 """A small synthetic kpgen dataset with known poses, for the BOP export tests (COCO
-annotations, train_pbr round trip): two coloured boxes, four frames in two shards."""
+annotations, train_pbr round trip): two coloured boxes, four frames in two shards, each
+instance's visib_fract as the generator writes it (visible pixels over the whole
+silhouette)."""
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -8,6 +10,7 @@ from kpgen.datasets.store.shards import (FORMAT, FORMAT_VERSION, Sample, depth_t
                                          write_shard)
 from kpgen.geometry import intrinsics, to_homogeneous
 from kpgen.mesh import load_model
+from kpgen.render.silhouette import silhouettes
 from kpgen.objects import ObjectRecord
 from meshes import write_box
 
@@ -48,11 +51,13 @@ def synthetic_dataset(root, renderer) -> dict:
     for seed, frame in enumerate(FRAMES):
         result = renderer.render([(models[i], p) for i, p in frame], K, W, H)
         depth = depth_to_mm(result.depth)
+        whole = [shape.count for shape in silhouettes(renderer, [(models[i], p) for i, p in frame], K, W, H)]
+        visible = [np.count_nonzero(result.instance == k) for k in range(1, len(frame) + 1)]
         samples.append(Sample(
             rgb=result.rgb, depth=depth, depth_filled=depth, instance=result.instance, K=K.astype(np.float32),
             obj_id=np.array([i for i, _ in frame], np.int16),
             pose=np.stack([p[:3] for _, p in frame]).astype(np.float32),
-            visib_fract=np.ones(len(frame), np.float32), bbox_visib=np.full((len(frame), 4), -1, np.int32),
+            visib_fract=np.divide(visible, whole, dtype=np.float32), bbox_visib=np.full((len(frame), 4), -1, np.int32),
             seed=seed))
     dataset = root / "dataset"
     dataset.mkdir()

@@ -20,6 +20,7 @@ from kpgen.errors import InputError
 from kpgen.geometry import intrinsics, to_homogeneous
 from kpgen.keypoints.files import points_text
 from kpgen.mesh import load_model
+from kpgen.render.silhouette import silhouettes
 from meshes import write_box
 from scipy.spatial.transform import Rotation
 
@@ -177,11 +178,13 @@ def round_trip(tmp_path_factory, renderer):
     for seed, frame in enumerate(poses()):
         result = renderer.render([(models[i], p) for i, p in frame], LINEMOD_K, W, H)
         depth = depth_to_mm(result.depth)
+        whole = [shape.count for shape in silhouettes(renderer, [(models[i], p) for i, p in frame], LINEMOD_K, W, H)]
+        visible = [np.count_nonzero(result.instance == k) for k in range(1, len(frame) + 1)]
         samples.append(Sample(
             rgb=result.rgb, depth=depth, depth_filled=depth, instance=result.instance,
             K=LINEMOD_K.astype(np.float32), obj_id=np.array([i for i, _ in frame], np.int16),
             pose=np.stack([p[:3] for _, p in frame]).astype(np.float32),
-            visib_fract=np.ones(len(frame), np.float32), bbox_visib=np.full((len(frame), 4), -1, np.int32),
+            visib_fract=np.divide(visible, whole, dtype=np.float32), bbox_visib=np.full((len(frame), 4), -1, np.int32),
             seed=seed))
     dataset = root / "dataset"
     dataset.mkdir()

@@ -27,7 +27,10 @@ from plyfile import PlyData
 from scipy.spatial import Delaunay
 
 from kpgen.cli.main import main
+from kpgen.datasets.convert.to_bop import export_bop
 from kpgen.datasets.store.shards import Dataset, frame_ids, read_manifest, write_manifest, write_shard
+from kpgen.geometry import to_homogeneous
+from kpgen.render.silhouette import rendered_silhouette
 from synthetic_bop import FRAMES, H, K, W, synthetic_dataset
 
 # (scene_id, im_id) of samples 0..3: shard 0 with recorded frames, shard 1 without.
@@ -239,6 +242,33 @@ def test_masks_are_binary_visible_part_and_projected_silhouette(export):
         vertices = ply_vertices(bop / "models" / f"obj_{obj_id:06d}.ply")
         hull, _, _ = hull_silhouette(K_, R, t, vertices)
         assert mask.any() and (mask != hull).sum() <= 2, (scene, im_id, k)
+
+
+class CountingRenderer:
+    """The real renderer, counting its mask renders."""
+
+    def __init__(self, renderer):
+        self.renderer, self.mask_renders = renderer, 0
+
+    def render_masks(self, *args, **kwargs):
+        self.mask_renders += 1
+        return self.renderer.render_masks(*args, **kwargs)
+
+
+def test_instances_wholly_in_view_are_not_rendered_again(export, renderer, tmp_path):
+    """An instance of a generated sample with visib_fract 1 has its visible mask as its
+    silhouette; the export renders only the others, and every mask/ file equals the
+    instance rendered alone."""
+    original, models = export["original"], export["models"]
+    counting = CountingRenderer(renderer)
+    export_bop(original.folder, tmp_path / "bop", counting)
+    fractions = [float(f) for index in range(len(original)) for f in original[index].visib_fract]
+    assert 0 < counting.mask_renders <= sum(f < 1 for f in fractions) < len(fractions)
+    for scene, im_id, index, k, obj_id, _ in instances():
+        mask = read_png(scene_dir(tmp_path / "bop", scene) / "mask" / f"{im_id:06d}_{k:06d}.png") == 255
+        pose = original[index].pose[k].astype(np.float64)
+        alone = rendered_silhouette(renderer, models[obj_id], to_homogeneous(pose[:, :3], pose[:, 3]), K, W, H)[0]
+        assert np.array_equal(mask, alone), (scene, im_id, k)
 
 
 def test_scene_gt_info_counts_fractions_and_boxes(export):

@@ -39,7 +39,7 @@ from kpgen.datasets.synth.holefill import fill_depth
 from kpgen.errors import InputError
 from kpgen.geometry import to_homogeneous
 from kpgen.render.renderer import shared_renderer
-from kpgen.render.silhouette import rendered_silhouette
+from kpgen.render.silhouette import silhouettes
 from kpgen.signals import signals_held
 from kpgen.timing import StageTimer
 
@@ -122,19 +122,17 @@ def rendered_instances(gt: list, pose4: list, models: dict, renderer, K, depth, 
 def _visibility(gt: list, instance, pose4: list, models: dict, renderer, K, gt_info) -> tuple:
     """(visib_fract (M,) float32, bbox_visib (M,4) int32 shard boxes): from ``gt_info`` when
     given, else the instance's pixels over its whole silhouette rendered alone."""
-    height, width = instance.shape
-    visib = np.zeros(len(gt), np.float32)
-    bbox = np.full((len(gt), 4), -1, np.int32)
-    for k, (obj_id, _) in enumerate(gt):
-        if gt_info is not None:
-            visib[k] = float(gt_info[k]["visib_fract"])
-            bbox[k] = shard_box(np.asarray(gt_info[k]["bbox_visib"], dtype=np.float64).round())
-        else:
-            mask = instance == k + 1
-            px_all = rendered_silhouette(renderer, models[obj_id], pose4[k], K, width, height)[1]
-            visib[k] = mask.sum() / px_all if px_all else 0.0
-            bbox[k] = shard_box(bop_bbox(mask))
-    return visib, bbox
+    if gt_info is not None:
+        visib = [float(info["visib_fract"]) for info in gt_info]
+        boxes = [shard_box(np.asarray(info["bbox_visib"], dtype=np.float64).round()) for info in gt_info]
+    else:
+        height, width = instance.shape
+        alone = silhouettes(renderer, [(models[obj_id], p) for (obj_id, _), p in zip(gt, pose4)],
+                            np.asarray(K, np.float64), width, height)
+        masks = [instance == k for k in range(1, len(gt) + 1)]
+        visib = [m.sum() / shape.count if shape.count else 0.0 for m, shape in zip(masks, alone)]
+        boxes = [shard_box(bop_bbox(m)) for m in masks]
+    return np.array(visib, np.float32).reshape(-1), np.array(boxes, np.int32).reshape(-1, 4)
 
 
 # =========================================================================== the job

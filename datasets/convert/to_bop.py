@@ -16,7 +16,7 @@ from kpgen.datasets.store.shards import Dataset, MANIFEST, frame_ids
 from kpgen.errors import InputError
 from kpgen.geometry import to_homogeneous
 from kpgen.io import write_image
-from kpgen.render.silhouette import rendered_silhouette
+from kpgen.render.silhouette import Silhouette, silhouettes
 from kpgen.signals import raise_pending_stop, stop_signals_first
 
 __all__ = ["export_bop"]
@@ -140,14 +140,11 @@ def _export_image(scene_dir: Path, im_id: int, sample, models: dict, renderer) -
     the masks as the BOP toolkit does, its COCO annotations from the same masks)."""
     stem = f"{im_id:06d}"
     height, width = sample.depth.shape
-    K = np.asarray(sample.K, dtype=np.float64)
     write_image(scene_dir / "rgb" / f"{stem}.png", cv2.cvtColor(sample.rgb, cv2.COLOR_RGB2BGR))
     write_image(scene_dir / "depth" / f"{stem}.png", sample.depth.astype(np.uint16))
     infos, annotations = [], []
-    for k, (obj_id, pose) in enumerate(zip(sample.obj_id, sample.pose)):
-        pose = pose.astype(np.float64)
-        mask, px_all, bbox_obj = rendered_silhouette(renderer, models[int(obj_id)],
-                                                     to_homogeneous(pose[:, :3], pose[:, 3]), K, width, height)
+    for k, (obj_id, shape) in enumerate(zip(sample.obj_id, _silhouettes(sample, models, renderer))):
+        mask, px_all, bbox_obj = shape.bop_figures(width, height)
         visib = sample.instance == k + 1
         write_image(scene_dir / "mask" / f"{stem}_{k:06d}.png", mask.astype(np.uint8) * 255)
         write_image(scene_dir / "mask_visib" / f"{stem}_{k:06d}.png", visib.astype(np.uint8) * 255)
@@ -162,3 +159,19 @@ def _export_image(scene_dir: Path, im_id: int, sample, models: dict, renderer) -
         if annotation is not None:
             annotations.append(annotation)
     return infos, annotations
+
+
+def _silhouettes(sample, models: dict, renderer) -> list:
+    """The `Silhouette` of each instance of ``sample`` rendered alone.
+
+    In a generated sample (seed >= 0) an instance's visible pixels lie in its silhouette by
+    construction, so visib_fract exactly 1 means that the silhouette is the visible mask: it
+    is taken from the instance map, not rendered (exact while 9 W H < 2^25, so that no
+    fraction below 1 rounds to 1 in float32). The others are rendered by `silhouettes`.
+    """
+    height, width = sample.instance.shape
+    in_view = [sample.seed >= 0 and 9 * width * height < 2 ** 25 and float(f) == 1.0 for f in sample.visib_fract]
+    poses = [to_homogeneous(p[:, :3], p[:, 3]) for p in sample.pose.astype(np.float64)]
+    rendered = iter(silhouettes(renderer, [(models[int(o)], p) for o, p, seen in zip(sample.obj_id, poses, in_view)
+                                           if not seen], np.asarray(sample.K, np.float64), width, height))
+    return [Silhouette(sample.instance == k + 1, 0, 0) if seen else next(rendered) for k, seen in enumerate(in_view)]
