@@ -16,12 +16,19 @@ shading, and the whole command against a stand-in for the official FFB6D tool.
    OffscreenRenderer per view, ORB, whole-pixel depth lifting). ``ratio`` = kpgen / official;
    ``import_s`` is each command's module import time (``python -X importtime``, one extra run).
 
+4. Batch: one `kpgen select --mesh-dir DIR --views 9` over the six shared meshes above and
+   the two built-in examples (`kpgen.examples`, the meshes of ``make demo``), start-up
+   included, against the stand-in run once per mesh (the official tool takes one mesh per
+   run), in the same run and alternating with it: seconds per mesh and ``ratio`` = kpgen /
+   official.
+
 Goals on a 2-core machine: at most 40 ms per view amortised; the 9-view ape at 0.25x the
-official tool's time.
+official tool's time; 9 views per mesh in batch at 0.5x.
 
-    python benchmarks/bench_select.py [--runs 3] [--command-only]
+    python benchmarks/bench_select.py [--runs 3] [--command-only] [--batch-only]
 
-``--command-only`` runs part 3 alone (the whole ape command against the stand-in).
+``--command-only`` runs part 3 alone (the whole ape command against the stand-in),
+``--batch-only`` part 4 alone.
 """
 
 import argparse
@@ -151,6 +158,52 @@ def time_ape_commands(runs: int) -> dict:
             "official_runs_s": [round(t, 3) for t in times["official"]]}
 
 
+def batch_folder(folder: Path) -> dict:
+    """{name: mesh path} of the batch: the shared meshes linked into ``folder`` with the
+    files beside them that they name (MTL, textures), and the built-in examples written there."""
+    from kpgen.examples import write_examples
+
+    meshes = {}
+    for key, path in MESHES.items():
+        sidecars = [] if path.suffix == ".ply" else [p for p in path.parent.iterdir() if p.suffix.lower() not in
+                                                     (".obj", ".ply", ".glb", ".gltf")]
+        for source in (path, *sidecars):
+            (folder / source.name).symlink_to(source)
+        meshes[key] = folder / path.name
+    for path in write_examples(folder):
+        meshes[f"example_{path.stem}"] = path
+    return meshes
+
+
+def time_batch(runs: int) -> dict:
+    """The batch `kpgen select --mesh-dir` of 9 views against the stand-in once per mesh,
+    alternating, ``runs`` times each: medians of the seconds per mesh, and their ratio."""
+    with tempfile.TemporaryDirectory() as tmp:
+        folder, out = Path(tmp) / "meshes", Path(tmp) / "out"
+        folder.mkdir()
+        meshes = batch_folder(folder)
+        kpgen = [sys.executable, "-m", "kpgen.cli.main", "select", "--mesh-dir", str(folder), "--views", "9",
+                 "--out", str(out)]
+        times = {"kpgen": [], "official": []}
+        for _ in range(runs):
+            times["kpgen"].append(_wall(kpgen)[0])
+            times["official"].append(sum(
+                _wall([sys.executable, str(OFFICIAL), str(path), "--scale2m", "1000" if key.startswith("lmo") else "1",
+                       "--out", f"{out}/official-{key}.txt"])[0] for key, path in meshes.items()))
+    per_mesh = {name: statistics.median(t) / len(meshes) for name, t in times.items()}
+    return {"meshes": sorted(meshes), "views": 9, "kpgen_s_per_mesh": round(per_mesh["kpgen"], 3),
+            "official_s_per_mesh": round(per_mesh["official"], 3),
+            "ratio": round(per_mesh["kpgen"] / per_mesh["official"], 3), "goal_ratio": 0.5,
+            "kpgen_runs_s": [round(t, 2) for t in times["kpgen"]],
+            "official_runs_s": [round(t, 2) for t in times["official"]]}
+
+
+def _print_batch(batch: dict):
+    print(f"batch of {len(batch['meshes'])} meshes, 9 views: kpgen --mesh-dir {batch['kpgen_s_per_mesh']:.2f} s per "
+          f"mesh, official stand-in once per mesh {batch['official_s_per_mesh']:.2f} s: ratio {batch['ratio']:.2f} "
+          f"(goal 0.5)")
+
+
 def _measure_in_process(path: Path, runs: int) -> dict:
     out = subprocess.run([sys.executable, __file__, "--one", str(path), "--runs", str(runs)],
                          check=True, capture_output=True, text=True)
@@ -178,10 +231,20 @@ def main():
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--command-only", action="store_true",
                         help="only the whole-command part: the 9-view ape against the official stand-in")
+    parser.add_argument("--batch-only", action="store_true",
+                        help="only the batch part: --mesh-dir of eight meshes against the stand-in per mesh")
     parser.add_argument("--one", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         print(json.dumps(measure_one(args.one, args.runs)))
+        return
+    if args.batch_only:
+        missing = [str(p) for p in MESHES.values() if not p.exists()]
+        if missing:
+            sys.exit(f"bench_select: shared assets missing: {', '.join(missing)}")
+        batch = time_batch(args.runs)
+        _print_batch(batch)
+        print(json.dumps({"benchmark": "select", "runs": args.runs, "batch": batch}))
         return
     if args.command_only:
         if not APE.exists():
@@ -207,11 +270,13 @@ def main():
             textureless[key] = _measure_in_process(path, args.runs)
             _print_row(key, textureless[key])
     ape = time_ape_commands(args.runs)
+    batch = time_batch(args.runs)
     worst_per_view = max(f["ms_per_view"] for f in [*figures.values(), *textureless.values()])
     print(f"\nworst amortised time per view: {worst_per_view:.1f} ms (goal 40 ms); detection runs in a "
           "thread beside rendering, so stage times overlap")
     _print_ape(ape)
-    print(json.dumps({"benchmark": "select", "runs": args.runs, "ape_command": ape,
+    _print_batch(batch)
+    print(json.dumps({"benchmark": "select", "runs": args.runs, "ape_command": ape, "batch": batch,
                       "worst_ms_per_view": worst_per_view, "meshes": figures, "textureless": textureless}))
 
 

@@ -21,7 +21,9 @@ helpers of its ``utils.py``) is published to behave; written for this benchmark,
 
 One deliberate difference: the official script renders the file as it is but places the
 cameras in metres (``scale2m``), which puts them inside a millimetre mesh; here the loaded
-mesh is scaled by ``1 / scale2m`` so that the views see the object (same work per view).
+mesh is scaled by ``1 / scale2m`` so that the views see the object (same work per view). And
+a file that trimesh reads as a scene (a glTF) is merged into one mesh (``force="mesh"``),
+where the official script would stop, so that it runs on every mesh kpgen does.
 
     python benchmarks/official_select.py MESH --scale2m 1000 --out kps.txt
 """
@@ -77,7 +79,7 @@ def object_to_camera_cv(camera_gl: np.ndarray, object_pose: np.ndarray) -> np.nd
 
 def render_view(mesh_path, scale: float, object_pose, camera_gl):
     """(rgb (H,W,3) uint8, depth (H,W) float32 m) of one view, set up from scratch as the tool does."""
-    loaded = trimesh.load(mesh_path)
+    loaded = trimesh.load(mesh_path, force="mesh")
     loaded.apply_scale(scale)
     scene = pyrender.Scene(ambient_light=[0.9, 0.9, 0.9])
     scene.add_node(pyrender.Node(mesh=pyrender.Mesh.from_trimesh(loaded), matrix=object_pose))
@@ -102,7 +104,7 @@ def lift_orb(rgb, depth, object_to_camera) -> np.ndarray:
 
 def official_keypoints(mesh_path, scale2m: float, n: int = 8, seed: int = 0) -> np.ndarray:
     """(n,3) keypoints in the mesh's frame, metres, the way the official tool chooses them."""
-    vertices = np.asarray(trimesh.load(mesh_path).vertices) / scale2m
+    vertices = np.asarray(trimesh.load(mesh_path, force="mesh").vertices) / scale2m
     object_pose = np.eye(4)
     object_pose[:3, 3] = -vertices.mean(axis=0)
     radius = np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)) / 2.0
