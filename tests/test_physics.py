@@ -17,7 +17,7 @@ from kpgen.mesh import load_model, model_from_trimesh
 
 pytest.importorskip("pybullet", reason="placement 'physics' needs pybullet")
 
-from kpgen.datasets.synth.physics import drop_poses, settle  # noqa: E402
+from kpgen.datasets.synth.physics import HULL_TOLERANCE_M, collision_hull, drop_poses, settle  # noqa: E402
 from kpgen.datasets.synth.presets import PRESETS, preset  # noqa: E402
 from kpgen.datasets.synth.scene import make_assets, render_sample, sample_scene  # noqa: E402
 from kpgen.datasets.synth.settings import settings_from_dict  # noqa: E402
@@ -82,6 +82,22 @@ def test_a_tilted_box_falls_flat_on_a_face():
     assert abs(abs(pose[2, 2]) - 1.0) < 1e-3
     assert abs(pose[2, 3] - 0.02) < TOLERANCE_M
     assert abs(_world_vertices(box, pose)[:, 2].min()) < TOLERANCE_M
+
+
+def test_collision_hulls_are_few_points_within_the_tolerance_of_the_mesh_hull(lmo_models):
+    for model in lmo_models:
+        points, centroid, volume = collision_hull(model)
+        exact = ConvexHull(model.vertices)
+        assert volume == pytest.approx(exact.volume, rel=1e-9)  # the mass is the exact hull's
+        solid = exact.points[exact.vertices]
+        assert np.allclose(centroid, solid.mean(axis=0), atol=0.02)  # inside, near the middle
+        assert len(points) <= len(solid) / 4
+        simple = ConvexHull(points + centroid)
+        gaps = np.linalg.norm((points + centroid)[:, None] - solid[None], axis=2).min(axis=1)
+        assert gaps.max() < 1e-9  # a subset of the hull's vertices: never larger than it
+        # every vertex of the exact hull lies within the tolerance of the simple hull
+        assert _depth_inside(solid, simple.equations).min() >= -HULL_TOLERANCE_M
+        assert simple.volume > 0.95 * exact.volume
 
 
 DETERMINISM = """
