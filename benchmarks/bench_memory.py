@@ -13,7 +13,7 @@
 For each: the peak resident memory at 10 % and at 100 % of the run and their ratio (the goal:
 within 10 %, i.e. ratio <= 1.10), and the descriptors and contexts at the same points.
 
-    python benchmarks/bench_memory.py [--scenes 5000] [--steps 2000] [--skip-training]
+    python benchmarks/bench_memory.py [--scenes 5000] [--steps 2000] [--skip-training] [--skip-generate]
 """
 
 import argparse
@@ -164,14 +164,15 @@ def main():
     parser.add_argument("--scenes", type=int, default=5000)
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--skip-training", action="store_true")
+    parser.add_argument("--skip-generate", action="store_true")
     args = parser.parse_args()
     figures = {"benchmark": "memory", "goal_ratio": GOAL}
-    print(f"scenes generate, {args.scenes} scenes, 1 worker:")
-    figures["generate"] = generate_run(args.scenes)
-    g = figures["generate"]
-    print(f"  peak RSS {g['peak_rss_mb_at_10pct']:.0f} MB at 10 %, {g['peak_rss_mb_at_100pct']:.0f} MB at 100 % "
-          f"(ratio {g['ratio']:.3f}, goal <= {GOAL}); fds {g['fds_at_10pct']} -> {g['fds_at_100pct']}; "
-          f"GL contexts {g['gl_contexts_at_10pct']} -> {g['gl_contexts_at_100pct']}")
+    if not args.skip_generate:
+        print(f"scenes generate, {args.scenes} scenes, 1 worker:")
+        figures["generate"] = g = generate_run(args.scenes)
+        print(f"  peak RSS {g['peak_rss_mb_at_10pct']:.0f} MB at 10 %, {g['peak_rss_mb_at_100pct']:.0f} MB at 100 % "
+              f"(ratio {g['ratio']:.3f}, goal <= {GOAL}); fds {g['fds_at_10pct']} -> {g['fds_at_100pct']}; "
+              f"GL contexts {g['gl_contexts_at_10pct']} -> {g['gl_contexts_at_100pct']}")
     if not args.skip_training:
         print(f"training, {args.steps} steps of the tiny network:")
         figures["training"] = t = training_run(args.steps)

@@ -2,9 +2,11 @@
 
 import hashlib
 import json
+import os
 import subprocess
 import sys
 import textwrap
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +69,46 @@ def test_resume_continues_bit_exactly(tiny_data, tmp_path):
     a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
     assert digest(a["model"]) == digest(b["model"])
     assert a["optimizer"]["state"][0]["exp_avg"].equal(b["optimizer"]["state"][0]["exp_avg"])
+
+
+def _loader_workers() -> int:
+    """The DataLoader worker processes (spawned) of this process alive now."""
+    count = 0
+    for entry in Path("/proc").iterdir():
+        try:
+            parent = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            command = (entry / "cmdline").read_bytes()
+        except (OSError, IndexError, ValueError):
+            continue
+        count += parent == os.getpid() and b"spawn_main" in command
+    return count
+
+
+def test_validation_workers_start_after_the_training_workers_end_and_change_nothing(tiny_data, tmp_path):
+    """Two sets of DataLoader workers at once held twice their memory (benchmarks/bench_memory.py):
+    the training loader is let go before a validation and a new one goes on after it, with
+    the same result as a run that never stops to validate."""
+    train_dir, val_dir = tiny_data
+    seen, stop = [], threading.Event()
+
+    def watch():
+        while not stop.is_set():
+            seen.append(_loader_workers())
+            stop.wait(0.05)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:  # 4 steps per epoch: validations at steps 2 and 6, within epochs
+        validated = train([train_dir], val_dir, tmp_path / "a", quick(max_steps=6, validate_every=2, workers=1),
+                          progress=False)
+    finally:
+        stop.set()
+        watcher.join()
+    assert max(seen) == 1  # workers ran, never two sets at once
+    lines = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [line["step"] for line in lines if line["split"] == "val"] == [2, 4, 6]
+    straight = train([train_dir], val_dir, tmp_path / "b", quick(max_steps=6), progress=False)
+    assert digest(validated["model"].state_dict()) == digest(straight["model"].state_dict())
 
 
 def test_checkpoints_are_checked_on_load(tiny_data, tmp_path):

@@ -329,25 +329,39 @@ class Trainer:
         epoch = self.state["epoch"]
         self.train_set.set_epoch(epoch)
         order = self._order(epoch)
-        done_in_epoch = self.state["step"] - epoch * self.steps_per_epoch
+        while True:
+            rest = order[(self.state["step"] - epoch * self.steps_per_epoch) * self.config.batch_size:]
+            if not len(rest):
+                break
+            if self._steps(rest, bar):
+                return
+        self.state["epoch"] += 1
+
+    def _steps(self, indices, bar) -> bool:
+        """Steps over ``indices`` in order up to the next validation, then the validation, once
+        the training loader and its workers are gone (the validation's loader starts workers of
+        its own: two sets at once held twice their memory). Whether the run is over."""
         self.model.train()
-        for batch in _loader(self.train_set, order[done_in_epoch * self.config.batch_size:], self.config,
-                             self.ctx.device):
+        for batch in _loader(self.train_set, indices, self.config, self.ctx.device):
             raise_pending_stop()
             self._step(_good(batch, self.config.skip_bad, self.skipped))
             bar.update(1)
             if self.figures:
                 bar.set_postfix(loss=f"{self.figures['total']:.4f}")
             out_of_time = self._out_of_time()
-            self._validate_and_save(final=out_of_time)
-            if out_of_time:
-                self.note = (f"stopped at the {self.config.max_minutes:g}-minute budget (max_minutes) after step "
-                             f"{self.state['step']} of {self.total_steps}; validated and saved "
-                             f"{self.out_dir / 'last.pt'}; kpgen train --resume continues")
-                self.log.write({"step": self.state["step"], "split": "stop", "reason": "max_minutes"})
-            if out_of_time or self.state["step"] >= self.total_steps:
-                return
-        self.state["epoch"] += 1
+            over = out_of_time or self.state["step"] >= self.total_steps
+            if over or self.state["step"] % self.config.validate_every == 0:
+                break
+            self._validate_and_save()  # a checkpoint, where one is due
+        else:
+            return False
+        self._validate_and_save(final=out_of_time)
+        if out_of_time:
+            self.note = (f"stopped at the {self.config.max_minutes:g}-minute budget (max_minutes) after step "
+                         f"{self.state['step']} of {self.total_steps}; validated and saved "
+                         f"{self.out_dir / 'last.pt'}; kpgen train --resume continues")
+            self.log.write({"step": self.state["step"], "split": "stop", "reason": "max_minutes"})
+        return over
 
     def _out_of_time(self) -> bool:
         """Whether the max_minutes budget is spent (on any rank: all stop at the same step)."""
