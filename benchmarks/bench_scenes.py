@@ -13,8 +13,10 @@ of them off (uniform ambient light, pattern tables, an ideal camera).
 2. Per feature: the median ms per scene with all features on and with that one feature off
    (``--feature-scenes`` scenes each); the difference is what the feature costs.
 3. The whole job with 1 and 2 workers (``kpgen.datasets.synth.generate``), photographic and
-   plain, scenes per second measured after the workers are up, and the speed-up of 2
-   workers over 1.
+   plain: scenes per second over ``--scenes`` scenes after the first ``--warm-scenes`` per
+   worker (each worker makes its 16 rooms and 32 distractor shapes, with their stable poses,
+   on first use: a long job's steady rate), and, beside it, over those first scenes; the
+   speed-up of 2 workers over 1.
 3. The same-process baseline: bare pyrender renders of comparable scenes (the five meshes
    over a plane, YCB-Video's camera, one light, new random poses and one colour + depth
    render per scene), scenes per second, median over repeats taken before and after each job
@@ -32,7 +34,7 @@ Goals on a 2-core machine: the whole job at least 1x the bare lit pyrender rate 
 and 0.75x when photographic (issue 23; issue 21 asked 0.5x); multiscale hole filling at most
 20 ms per frame.
 
-    python benchmarks/bench_scenes.py [--scenes 40] [--feature-scenes 12] [--repeats 5]
+    python benchmarks/bench_scenes.py [--scenes 40] [--feature-scenes 12] [--warm-scenes 40] [--repeats 5]
 """
 
 import argparse
@@ -107,21 +109,26 @@ def per_stage(library: Path, cache: Path, count: int, config: dict) -> dict:
             "depth_samples": [s.depth for s in samples[:10]]}
 
 
-def whole_job(library: Path, cache: Path, workers: int, count: int, config: dict) -> float:
-    """Scenes per second of the job, timed from the first finished scene on (start-up excluded)."""
+def whole_job(library: Path, cache: Path, workers: int, count: int, config: dict, warm: int) -> tuple:
+    """Scenes per second of the job: (of its first ``warm`` scenes per worker, timed from each
+    worker's first finished scene, start-up excluded; of the ``count`` scenes after them).
+    Each worker makes its pools of rooms and distractor shapes (and their stable poses) on
+    first use, so the first scenes pay for them and the later ones show the steady rate of a
+    long job."""
     from kpgen.datasets.synth.generate import Job, generate
     from kpgen.datasets.synth.settings import settings_from_dict
 
+    total = count + warm * workers
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ds"
         out.mkdir()
         shutil.copytree(cache, out / "keypoints")
         stamps = []
-        job = Job(library=library, out=out, num_scenes=count + 2 * workers, settings=settings_from_dict(config),
-                  shard_size=count + 2 * workers, workers=workers)
+        job = Job(library=library, out=out, num_scenes=total, settings=settings_from_dict(config),
+                  shard_size=total, workers=workers)
         generate(job, progress=lambda n: stamps.append(time.perf_counter()))
-    steady = stamps[2 * workers - 1:]
-    return (len(steady) - 1) / (steady[-1] - steady[0])
+    first, steady = stamps[workers - 1:warm * workers], stamps[warm * workers - 1:]
+    return tuple((len(part) - 1) / (part[-1] - part[0]) for part in (first, steady))
 
 
 class BareRenders:
@@ -217,6 +224,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=40, help="scenes per measurement")
     parser.add_argument("--feature-scenes", type=int, default=12, help="scenes per setting of the feature table")
+    parser.add_argument("--warm-scenes", type=int, default=40,
+                        help="scenes per worker of each whole job before its steady rate is timed")
     parser.add_argument("--repeats", type=int, default=5,
                         help="bare pyrender repeats: before and after each table job, the rest at the end (at least 4)")
     args = parser.parse_args()
@@ -238,13 +247,14 @@ def main():
                 repeats.append(bare.scenes_per_second(args.scenes, flat))
 
         bare_repeat()
-        rates = {}
+        rates, first_rates = {}, {}
         for look, config in (("photographic", CONFIG), ("plain", PLAIN_CONFIG)):
             for workers in (1, 2):
-                rates[look, workers] = whole_job(library, cache, workers, args.scenes, config)
+                first_rates[look, workers], rates[look, workers] = whole_job(library, cache, workers, args.scenes,
+                                                                              config, args.warm_scenes)
                 bare_repeat()
         physics_ms = per_stage(library, cache, args.scenes, PHYSICS_CONFIG)["ms_per_scene"]["physics"]
-        physics_rate = whole_job(library, cache, 1, args.scenes, PHYSICS_CONFIG)
+        physics_rate = whole_job(library, cache, 1, args.scenes, PHYSICS_CONFIG, args.warm_scenes)[1]
         for _ in range(max(args.repeats - 5, 1)):
             bare_repeat()
     fill = hole_filling(stages["photographic"].pop("depth_samples"))
@@ -264,7 +274,8 @@ def main():
     for look in ("photographic", "plain"):
         print(f"{look}: scenes per second 1 worker {rates[look, 1]:.2f}, 2 workers {rates[look, 2]:.2f} "
               f"(speed-up {rates[look, 2] / rates[look, 1]:.2f}x); over bare lit pyrender "
-              f"{ratios[look, 1]:.2f}x and {ratios[look, 2]:.2f}x (goal {RATIO_GOALS[look]}x)")
+              f"{ratios[look, 1]:.2f}x and {ratios[look, 2]:.2f}x (goal {RATIO_GOALS[look]}x); over the first "
+              f"{args.warm_scenes} scenes per worker {first_rates[look, 1]:.2f} and {first_rates[look, 2]:.2f}")
     print(f"bare pyrender, same process: lit {bare_rate:.2f} scenes/s (median of "
           f"{', '.join(f'{r:.2f}' for r in bare_rates[False])}), unlit {flat_rate:.2f}")
     print(f"physics on, 1 worker: {physics_rate:.2f} scenes/s ({physics_rate / rates['photographic', 1]:.2f}x the "
@@ -277,6 +288,8 @@ def main():
                       "bytes_per_1000_scenes": stages["photographic"]["bytes_per_1000_scenes"],
                       "feature_ms_per_scene": features,
                       "scenes_per_s": {f"{look}_{w}_workers": round(r, 2) for (look, w), r in rates.items()},
+                      "warm_scenes": args.warm_scenes,
+                      "first_scenes_per_s": {f"{look}_{w}_workers": round(r, 2) for (look, w), r in first_rates.items()},
                       "ratio_vs_bare_lit": {f"{look}_{w}_workers": round(r, 2) for (look, w), r in ratios.items()},
                       "ratio_goals": RATIO_GOALS,
                       "speedup_2_vs_1": {look: round(rates[look, 2] / rates[look, 1], 2) for look in RATIO_GOALS},
