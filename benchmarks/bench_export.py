@@ -12,8 +12,8 @@ second dataset (the same seed makes the same scenes). Each export and import run
   cancel; medians over the runs;
 - from-bop of the BOP export (the export's keypoint files are reused, so no SIFT-FPS runs):
   the same figures, and the ratio of each export's marginal rate to from-bop's;
-- the BOP ``mask/`` silhouettes: the mask renders per instance that export-bop makes, and, on
-  the same samples, ms per frame of the silhouettes as export-bop makes them against the
+- the BOP ``mask/`` silhouettes: the share of instances export-bop renders (those not wholly
+  in view; one window render each), and, on the same samples, ms per frame of the silhouettes as export-bop makes them against the
   baseline of one window render per instance (`rendered_silhouette`, what every instance
   cost before); and ms per frame of the COCO annotations (RLE of the visible masks).
 
@@ -33,17 +33,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-
-
-class CountingRenderer:
-    """A renderer that counts its mask renders and passes everything to the real one."""
-
-    def __init__(self, renderer):
-        self.renderer, self.mask_renders = renderer, 0
-
-    def render_masks(self, *args, **kwargs):
-        self.mask_renders += 1
-        return self.renderer.render_masks(*args, **kwargs)
 
 
 def make_datasets(root: Path, scenes: int) -> dict:
@@ -88,7 +77,7 @@ def rates(call, folders: dict, counts: dict, work: Path, runs: int) -> dict:
 def mask_stages(folder: Path, renderer) -> dict:
     """On every sample of ``folder``, after an untimed pass: ms per frame of export-bop's
     silhouettes, of the baseline (one window render per instance) and of the COCO
-    annotations; mask renders per instance."""
+    annotations; the share of instances in view (not rendered)."""
     import numpy as np
 
     from kpgen.datasets.convert.export import load_models, object_entries
@@ -103,13 +92,12 @@ def mask_stages(folder: Path, renderer) -> dict:
     samples = [dataset[i] for i in range(len(dataset))]
     for sample in samples:  # untimed: the models' first renders upload them
         _silhouettes(sample, models, renderer)
-    counting = CountingRenderer(renderer)
     clock = {"export_ms": 0.0, "per_instance_ms": 0.0, "coco_ms": 0.0}
     instances = in_view = 0
     for sample in samples:
         height, width = sample.instance.shape
         start = time.perf_counter()
-        shapes = [shape.bop_figures(width, height) for shape in _silhouettes(sample, models, counting)]
+        shapes = [shape.bop_figures(width, height) for shape in _silhouettes(sample, models, renderer)]
         clock["export_ms"] += time.perf_counter() - start
         start = time.perf_counter()
         for obj_id, pose in zip(sample.obj_id, sample.pose.astype(np.float64)):
@@ -123,7 +111,7 @@ def mask_stages(folder: Path, renderer) -> dict:
         instances += len(sample.obj_id)
         in_view += int(np.sum(sample.visib_fract == 1.0))
     figures = {key: 1000.0 * value / len(samples) for key, value in clock.items()}
-    figures.update(renders_per_instance=counting.mask_renders / instances, in_view_share=in_view / instances,
+    figures.update(rendered_share=1 - in_view / instances, in_view_share=in_view / instances,
                    instances_per_frame=instances / len(samples),
                    silhouettes_ratio=figures["export_ms"] / figures["per_instance_ms"])
     return figures
@@ -171,7 +159,7 @@ def main():
         ratio = f"{row['over_from_bop']:>14.2f}" if "over_from_bop" in row else f"{'1 (baseline)':>14}"
         print(f"{job:<12} {row['whole_fps']:>10.2f} {row['marginal_fps']:>13.2f} {ratio}")
     print(f"BOP masks: {masks['instances_per_frame']:.2f} instances per frame, {masks['in_view_share']:.0%} wholly in "
-          f"view; {masks['renders_per_instance']:.2f} mask renders per instance")
+          f"view, {masks['rendered_share']:.2f} rendered")
     print(f"  silhouettes {masks['export_ms']:.1f} ms per frame against {masks['per_instance_ms']:.1f} ms with one "
           f"render per instance (ratio {masks['silhouettes_ratio']:.2f}); COCO annotations {masks['coco_ms']:.1f} ms")
     print(json.dumps({"benchmark": "export", "scenes": args.scenes, "runs": args.runs, **figures, "masks": masks}))

@@ -204,6 +204,13 @@ def _print_batch(batch: dict):
           f"(goal 0.5)")
 
 
+def _require(paths):
+    """Exit naming the shared assets among ``paths`` that are missing."""
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        sys.exit(f"bench_select: shared assets missing: {', '.join(missing)}")
+
+
 def _measure_in_process(path: Path, runs: int) -> dict:
     out = subprocess.run([sys.executable, __file__, "--one", str(path), "--runs", str(runs)],
                          check=True, capture_output=True, text=True)
@@ -239,24 +246,18 @@ def main():
         print(json.dumps(measure_one(args.one, args.runs)))
         return
     if args.batch_only:
-        missing = [str(p) for p in MESHES.values() if not p.exists()]
-        if missing:
-            sys.exit(f"bench_select: shared assets missing: {', '.join(missing)}")
+        _require(MESHES.values())
         batch = time_batch(args.runs)
         _print_batch(batch)
         print(json.dumps({"benchmark": "select", "runs": args.runs, "batch": batch}))
         return
     if args.command_only:
-        if not APE.exists():
-            sys.exit(f"bench_select: shared asset missing: {APE}")
+        _require([APE])
         ape = time_ape_commands(args.runs)
         _print_ape(ape)
         print(json.dumps({"benchmark": "select", "runs": args.runs, "ape_command": ape}))
         return
-    missing = [str(p) for p in MESHES.values() if not p.exists()]
-    missing += [str(ASSETS / "ycbv_mini/models" / n) for n in YCBV_MODELS if not (ASSETS / "ycbv_mini/models" / n).is_dir()]
-    if missing:
-        sys.exit(f"bench_select: shared assets missing: {', '.join(missing)}")
+    _require([*MESHES.values(), *(ASSETS / "ycbv_mini/models" / n / "textured_simple.obj" for n in YCBV_MODELS)])
 
     print(f"{'mesh':<17} {'wall s':>7} {'ms/view':>8} {'render':>7} {'x rend':>6} {'MiB':>6}  "
           f"{'load':>5} {'render':>6} {'detect':>6} {'lift':>5} {'select':>6} {'report':>6}  "
