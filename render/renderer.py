@@ -327,7 +327,7 @@ def shared_renderer(gl: str = "egl") -> "Renderer":
     others), so library code that is not handed a renderer takes this one.
     """
     if gl not in _shared:
-        _shared[gl] = Renderer(gl, max_models=64)
+        _shared[gl] = Renderer(gl, max_models=128)
     return _shared[gl]
 
 

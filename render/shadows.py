@@ -6,17 +6,28 @@ nothing in that depth map lies nearer the light than the point itself. Edges are
 percentage-closer filtering: the test is made at `TAPS` offsets on a disk of ``softness``
 shadow-map pixels and averaged. Points are moved one shadow-map pixel along their normal
 before the test, and a small bias is added, so that a surface does not shadow itself.
+
+Casters are drawn into the maps as simplified copies of their meshes (`shadow_caster`),
+within `CASTER_TOLERANCE_M` of the surface: far below the bias and a map pixel (a few mm),
+and several times cheaper for the software rasteriser (a 45,000-triangle mesh casts the
+shadow of its 4,000-triangle copy).
 """
+
+from functools import lru_cache
 
 import cv2
 import numpy as np
+import trimesh
 
 from kpgen.geometry import transform
+from kpgen.mesh import model_from_trimesh
 from kpgen.render.shading import rotate
 from kpgen.render.renderer import Projection
 
 TAPS = 12
 MAP_SCALE = 0.5  # shadow-map pixels per image pixel along each axis
+CASTER_TOLERANCE_M = 1e-3  # a simplified caster's greatest distance from the mesh, both ways
+CASTER_MIN_TRIANGLES = 1000  # the fewest triangles a simplified caster is tried with
 _MAX_HALF_ANGLE = np.radians(75.0)  # a point light's map covers at most 150 degrees
 
 
@@ -37,7 +48,8 @@ def shadow_visibility(renderer, instances, light, surface, shape: tuple, softnes
         return out
     map_w, map_h = max(16, int(w * MAP_SCALE)), max(16, int(h * MAP_SCALE))
     view, projection, in_light = light_camera(light, surface.points, instances, map_w, map_h)
-    shadow_depth = renderer.render_depth_view(instances, view, projection, map_w, map_h)
+    casters = [(shadow_caster(model), pose) for model, pose in instances]
+    shadow_depth = renderer.render_depth_view(casters, view, projection, map_w, map_h)
     texel = _texel_metres(projection, in_light[2])
     in_light += rotate(view[:3, :3], surface.normals) * texel  # one shadow-map pixel off the surface
     uv = projection.project(in_light)
@@ -48,6 +60,41 @@ def shadow_visibility(renderer, instances, light, surface, shape: tuple, softnes
     edge = _near_edges(out, present, int(np.ceil(softness)) + 2)[rows, cols]
     out[rows[edge], cols[edge]] = _taps(shadow_depth, uv[:, edge], z[edge], _disk(softness, rng))
     return out
+
+
+@lru_cache(maxsize=256)
+def shadow_caster(model):
+    """``model`` for the shadow maps, computed once per model: the coarsest of its
+    quadric-decimated copies (`CASTER_MIN_TRIANGLES`, twice as many, ...) that lies within
+    `CASTER_TOLERANCE_M` of its surface and its surface of the copy (at the vertices), or
+    ``model`` itself when no copy of fewer than half its triangles does."""
+    faces = len(model.faces)
+    if faces < 2 * CASTER_MIN_TRIANGLES:
+        return model
+    import open3d as o3d  # heavy (about 0.7 s): only once a large mesh casts a shadow
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices.astype(np.float64)),
+                                     o3d.utility.Vector3iVector(model.faces.astype(np.int32)))
+    mesh.remove_duplicated_vertices()  # texture seams split vertices; the copy must not crack there
+    whole = _distance_to(mesh)
+    count = CASTER_MIN_TRIANGLES
+    while 2 * count <= faces:
+        copy = mesh.simplify_quadric_decimation(count)
+        vertices, triangles = np.asarray(copy.vertices), np.asarray(copy.triangles)
+        if max(_distance_to(copy)(model.vertices).max(), whole(vertices).max()) <= CASTER_TOLERANCE_M:
+            return model_from_trimesh(trimesh.Trimesh(vertices, triangles, process=False),
+                                      f"{model.name} (shadow caster)")
+        count *= 2
+    return model
+
+
+def _distance_to(mesh):
+    """A function of points (N,3) m -> (N,) their distance (m) to the open3d ``mesh``'s surface."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return lambda points: scene.compute_distance(o3d.core.Tensor(np.asarray(points, dtype=np.float32))).numpy()
 
 
 def light_camera(light, points: np.ndarray, instances, width: int, height: int):
@@ -71,7 +118,7 @@ def light_camera(light, points: np.ndarray, instances, width: int, height: int):
     rotation = _look_rotation(target / max(np.linalg.norm(target), 1e-9))
     local = rotate(rotation, points - position.astype(np.float32)[:, None])
     ahead = local[2] > 1e-6
-    slopes = np.abs(local[:2, ahead] / local[2, ahead]).max(axis=1) if ahead.any() else np.ones(2)
+    slopes = (np.abs(local[:2]) / np.where(ahead, local[2], np.inf)).max(axis=1) if ahead.any() else np.ones(2)
     tangent = np.minimum(slopes * 1.05, np.tan(_MAX_HALF_ANGLE))
     f = min(width / 2 / tangent[0], height / 2 / tangent[1])
     far = max(float(local[2].max()), 0.1) + 0.05

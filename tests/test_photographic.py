@@ -14,7 +14,7 @@ from kpgen.mesh import load_model, model_from_trimesh
 from kpgen.render.environment import irradiance, load_environments, make_environment
 from kpgen.render.occlusion import ambient_occlusion
 from kpgen.render.shading import Ambient, Light, Surface, _direct, _Reflection, _reflectance_fit, shade, surfels
-from kpgen.render.shadows import shadow_visibility
+from kpgen.render.shadows import CASTER_TOLERANCE_M, shadow_caster, shadow_visibility
 
 W, H = 320, 240
 K = intrinsics(300.0, 300.0, 159.5, 119.5)
@@ -66,9 +66,22 @@ def test_shadows_fall_where_the_light_geometry_says(renderer, light):
     shadowed = _analytic_shadow(points, towards, centre)
     assert shadowed.sum() > 300  # the shadow is in view
     seen = visibility[rows, cols]
-    assert np.mean((seen < 0.5) == shadowed) > 0.995
+    # the sphere (5120 triangles) casts its simplified copy, within 1 mm of it: the outline may
+    # move by a fifth of a pixel on this plane
+    assert np.mean((seen < 0.5) == shadowed) > 0.994
     # soft edges: partial values only near the shadow's outline
     assert 0 < np.mean((seen > 0) & (seen < 1)) < 0.05
+
+
+def test_a_dense_mesh_casts_a_simplified_copy_within_tolerance_and_a_small_one_itself():
+    sphere = model_from_trimesh(trimesh.creation.icosphere(5, radius=0.1), "sphere")
+    caster = shadow_caster(sphere)
+    assert len(caster.faces) <= len(sphere.faces) // 4 and shadow_caster(sphere) is caster  # made once
+    corners = caster.vertices[caster.faces]
+    for points in (caster.vertices, corners.mean(axis=1), (corners[:, 0] + corners[:, 1]) / 2):
+        assert np.abs(np.linalg.norm(points, axis=1) - 0.1).max() <= CASTER_TOLERANCE_M
+    box = model_from_trimesh(trimesh.creation.box(extents=(0.1, 0.1, 0.1)), "box")
+    assert shadow_caster(box) is box
 
 
 def test_no_light_no_shadow_on_a_plane_alone(renderer):
@@ -147,7 +160,7 @@ def _specular_albedo(roughness, nv):
     n = np.tile(np.float32([[0], [0], [1]]), count)
     v = np.tile(np.float32([[np.sqrt(1 - nv * nv)], [0], [nv]]), count)
     rough = np.full(count, roughness, dtype=np.float32)
-    mirror = _Reflection(np.ones((3, count), np.float32), np.ones(count, np.float32), rough)
+    mirror = _Reflection(np.ones((3, count), np.float32), np.ones(count, np.float32), rough, np.zeros(count, np.int64))
     reflected = _direct(n, v, l, np.full(count, nv, np.float32), np.zeros((3, count), np.float32), mirror)
     return float(np.sum(reflected[0] * d_omega) / np.pi)
 
