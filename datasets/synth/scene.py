@@ -117,7 +117,8 @@ def make_assets(objects: dict, settings: SceneSettings, seed: int) -> SceneAsset
 
 
 def _distractor(rng, index: int):
-    """A primitive 3-15 cm across with colours from a procedural image mapped by position."""
+    """A primitive 3-15 cm across, textured with a procedural image mapped by position (a
+    texture, not vertex colours: the few hundred triangles of the primitive are enough)."""
     size = rng.uniform(0.03, 0.15)
     kind = index % 4
     if kind == 0:
@@ -129,13 +130,10 @@ def _distractor(rng, index: int):
         mesh = trimesh.creation.icosphere(subdivisions=2, radius=size / 2)
     else:
         mesh = trimesh.creation.capsule(height=size * 0.6, radius=size * rng.uniform(0.15, 0.35), count=[12, 12])
-    mesh = mesh.subdivide_to_size(size / 24, max_iter=6)
     image = procedural_image(rng, 256, 256)
     v = mesh.vertices - mesh.vertices.min(axis=0)
     uv = (v[:, :2] + v[:, 2:3] * 0.5) / max(float(np.ptp(v)), 1e-9)
-    pixels = np.clip((uv * 255).astype(int), 0, 255)
-    colors = np.column_stack([image[pixels[:, 1], pixels[:, 0]], np.full(len(v), 255)])
-    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=colors.astype(np.uint8))
+    mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(image))
     return model_from_trimesh(mesh, f"distractor-{index}")
 
 
