@@ -100,19 +100,21 @@ def irradiance(env: Environment, normals: np.ndarray) -> np.ndarray:
     return np.maximum(env.sh.T @ _sh_basis(normals), 0.0).astype(np.float32)
 
 
-def specular(env: Environment, directions: np.ndarray, roughness: np.ndarray) -> np.ndarray:
+def specular(env: Environment, directions: np.ndarray, roughness: np.ndarray, groups: np.ndarray) -> np.ndarray:
     """(3,N) float32 radiance along unit ``directions`` (3,N) prefiltered for ``roughness``
-    (N,) in [0, 1], interpolated between the two nearest `ROUGHNESS_LEVELS`. One lookup per
-    distinct roughness (a scene has one per material), in a copy blended for it."""
+    (N,) in [0, 1], interpolated between the two nearest `ROUGHNESS_LEVELS`. ``groups`` (N,)
+    int >= 0 puts points of one roughness together (one group per material): one lookup per
+    group, in a copy blended for its roughness."""
     h, w = env.levels[0].shape[:2]
     cols, rows = equirect_coordinates(directions, h, w)
     out = np.zeros(directions.shape, dtype=np.float32)
-    values, groups = np.unique(np.clip(roughness, 0.0, 1.0), return_inverse=True)
     order = np.argsort(groups, kind="stable")
-    starts = np.searchsorted(groups[order], np.arange(len(values) + 1))
-    for k, value in enumerate(values):
+    counts = np.bincount(groups)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    for k in np.flatnonzero(counts):
         chosen = order[starts[k]:starts[k + 1]]
-        out[:, chosen] = sample_points(_wrapped(_level(env, float(value))), cols[chosen] + 1, rows[chosen],
+        value = float(np.clip(roughness[chosen[0]], 0.0, 1.0))
+        out[:, chosen] = sample_points(_wrapped(_level(env, value)), cols[chosen] + 1, rows[chosen],
                                        cv2.BORDER_REPLICATE).T
     return out
 

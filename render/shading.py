@@ -75,7 +75,7 @@ class Surfels:
 def surfels(depth: np.ndarray, K: np.ndarray) -> Surfels:
     """The `Surfels` of an (H,W) depth map (m, 0 = nothing) seen with K (3,3)."""
     rows, cols = np.nonzero(depth > 0)
-    points = backproject_pixels(depth, K, rows, cols).T.astype(np.float32)
+    points = np.ascontiguousarray(backproject_pixels(depth, K, rows, cols).T, dtype=np.float32)  # rows contiguous
     normals = np.stack([c[rows, cols] for c in normal_components(depth, K)])
     return Surfels(rows, cols, points, normals)
 
@@ -97,11 +97,11 @@ def shade(albedo, surface: Surfels, lights, ambient: Ambient, instance=None, sur
     n, p = surface.normals, surface.points
     v = -p / np.sqrt(dot(p, p))
     base = np.ascontiguousarray(srgb_to_linear(albedo[rows, cols]).T)
-    rough, metal, spec = _material_maps(instance, surfaces, rows, cols)
+    rough, metal, spec, material = _material_maps(instance, surfaces, rows, cols)
     diffuse_colour = base * (1 - metal)
     # with neither specular nor metal anywhere, reflection is Lambert's alone (the same figures, faster)
     reflection = None if not (spec.any() or metal.any()) else _Reflection(
-        0.08 * spec * (1 - metal) + base * metal, 2 * spec * (1 - metal) + metal, rough)
+        0.08 * spec * (1 - metal) + base * metal, 2 * spec * (1 - metal) + metal, rough, material)
     nv = np.clip(dot(n, v), 1e-4, 1.0)
     radiance = np.zeros_like(base)
     for index, light in enumerate(lights):
@@ -143,12 +143,13 @@ def rotate(rotation: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 def _material_maps(instance, surfaces, rows, cols):
-    """(roughness, metalness, specular), each (N,) float32, at the pixels (rows, cols)."""
+    """(roughness, metalness, specular), each (N,) float32, and the material (N,) int (0 the
+    default `Surface`, i that of instance i) at the pixels (rows, cols)."""
     table = np.array([[s.roughness, s.metalness, s.specular] for s in (Surface(), *surfaces)], dtype=np.float32)
     ids = np.zeros(len(rows), dtype=np.int64) if instance is None else instance[rows, cols].astype(np.int64)
     ids[ids >= len(table)] = 0
     values = table[ids].T
-    return np.maximum(values[0], MIN_ROUGHNESS), values[1], values[2]
+    return np.maximum(values[0], MIN_ROUGHNESS), values[1], values[2], ids
 
 
 def _incident(light: Light, p: np.ndarray):
@@ -166,11 +167,13 @@ def _incident(light: Light, p: np.ndarray):
 @dataclass(frozen=True)
 class _Reflection:
     """Per pixel: Schlick's Fresnel ``f0 + (grazing - f0) (1 - cos)^5``, f0 (3,N) and grazing
-    (N,) (1 for physical materials, the specular scale for dielectrics), GGX roughness (N,)."""
+    (N,) (1 for physical materials, the specular scale for dielectrics), GGX roughness (N,),
+    and the ``material`` (N,) int of each pixel (its roughness is the material's)."""
 
     f0: np.ndarray
     grazing: np.ndarray
     roughness: np.ndarray
+    material: np.ndarray
 
 
 def _direct(n, v, l, nv, diffuse_colour, reflection: _Reflection | None) -> np.ndarray:
@@ -209,7 +212,7 @@ def _environment(ambient: Ambient, n, v, nv, diffuse_colour, reflection: _Reflec
     else:
         r = 2 * nv * n - v
         diffuse_light = irradiance(ambient.env, rotate(ambient.rotation, n))
-        specular_light = specular(ambient.env, rotate(ambient.rotation, r), rough)
+        specular_light = specular(ambient.env, rotate(ambient.rotation, r), rough, reflection.material)
     radiance = diffuse_colour * (1 - specular_weight) * diffuse_light + specular_weight * specular_light
     return radiance * np.float32(ambient.level)
 
