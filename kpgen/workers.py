@@ -3,15 +3,23 @@
 Ctrl-C reaches every process of the terminal's group and Slurm signals every process of a
 job step. Workers ignore both; the parent stops, cancels what has not started, waits for
 what has, and keeps only complete outputs.
+
+The pool is the parallelism: each worker's numerical libraries (OpenBLAS, OpenMP: numpy's
+matrix products, open3d) run one thread, unless the user's environment says otherwise.
+Their threads wait for work by spinning, so two workers with two threads each on two cores
+made photographic scenes 12 % slower than with one thread each (2026-12-22).
 """
 
+import os
 import signal
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from multiprocessing import get_context
 
 from kpgen.signals import leave_signals_to_parent
 
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+WORKER_THREADS = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class WorkerPool(ProcessPoolExecutor):
@@ -19,7 +27,8 @@ class WorkerPool(ProcessPoolExecutor):
 
     Workers are spawned inside `submit`, with the stop signals blocked: a new worker inherits
     the block, so it cannot die of a Ctrl-C before its start-up ignores it, and the parent
-    receives any that arrived meanwhile once `submit` returns.
+    receives any that arrived meanwhile once `submit` returns. A new worker also inherits
+    `WORKER_THREADS` (one thread per numerical library) where the environment sets none.
     """
 
     def __init__(self, workers: int, initializer=None, initargs=()):
@@ -29,7 +38,8 @@ class WorkerPool(ProcessPoolExecutor):
     def submit(self, fn, /, *args, **kwargs):
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
         try:
-            return super().submit(fn, *args, **kwargs)
+            with _environment(WORKER_THREADS):  # what a worker spawned now starts with
+                return super().submit(fn, *args, **kwargs)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
@@ -37,6 +47,18 @@ class WorkerPool(ProcessPoolExecutor):
         """On an error or interrupt, drop the work not yet started; always wait for the rest."""
         self.shutdown(wait=True, cancel_futures=exc_type is not None)
         return False
+
+
+@contextmanager
+def _environment(defaults: dict):
+    """Set the ``defaults`` this process's environment lacks, for the duration."""
+    added = {name: value for name, value in defaults.items() if name not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for name in added:
+            del os.environ[name]
 
 
 def _start_worker(initializer, initargs):
