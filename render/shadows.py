@@ -21,8 +21,9 @@ import trimesh
 
 from kpgen.geometry import transform
 from kpgen.mesh import model_from_trimesh
-from kpgen.render.shading import rotate
 from kpgen.render.renderer import Projection
+from kpgen.render.shading import rotate
+from kpgen.signals import signals_held
 
 TAPS = 12
 MAP_SCALE = 0.5  # shadow-map pixels per image pixel along each axis
@@ -71,7 +72,8 @@ def shadow_caster(model):
     faces = len(model.faces)
     if faces < 2 * CASTER_MIN_TRIANGLES:
         return model
-    import open3d as o3d  # heavy (about 0.7 s): only once a large mesh casts a shadow
+    with signals_held():  # heavy (about 0.7 s), and an import broken off by a stop signal exits 1
+        import open3d as o3d
 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices.astype(np.float64)),
                                      o3d.utility.Vector3iVector(model.faces.astype(np.int32)))
