@@ -4,8 +4,8 @@ commit, same run, for hunting a regression.
 Each commit is checked out into a temporary git worktree and run from there (a folder that
 maps the ``kpgen`` package onto the worktree's ``kpgen``, ``render``, ``datasets``, ``model``
 and ``cli``, as pyproject.toml does; this checkout's environment provides the dependencies).
-Each run is the real command, ``kpgen scenes generate --workers W``, on five shared meshes
-(LM-O ape, can, duck, the YCB banana, fuze), 5 objects and 0-3 distractors per scene, with
+Each run is the real command, ``kpgen scenes generate --workers W``, on bench_scenes.py's
+five shared meshes and scenes (5 objects and 0-3 distractors per scene), with
 the keypoints selected beforehand (untimed). It is timed whole, start-up included, for
 ``--short`` and ``--long`` scenes: the long job's extra scenes over its extra seconds are
 the steady rate of a long job, whatever a process does once (start-up, first-use pools);
@@ -34,18 +34,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench_scenes import CONFIG, MESHES, PLAIN_CONFIG, write_library
+
+from kpgen.io import toml_value
+
 ROOT = Path(__file__).resolve().parents[1]
-ASSETS = ROOT.parent / "shared" / "assets"
-MESHES = [
-    ("ape", ASSETS / "bop_lmo_mini/models/obj_000001.ply"),
-    ("can", ASSETS / "bop_lmo_mini/models/obj_000005.ply"),
-    ("duck", ASSETS / "bop_lmo_mini/models/obj_000009.ply"),
-    ("banana", ASSETS / "meshes/ycb_banana/textured_simple_reoriented.obj"),
-    ("fuze", ASSETS / "meshes/fuze/fuze.obj"),
-]
-SCENES = 'objects_per_scene = [5, 5]\ndistractors = [0, 3]\n'
-PLAIN = ('shadows = false\nambient_occlusion = 0.0\nspecular = false\nenvironments = "uniform"\n'
-         'tables = "patterns"\ncolour_camera = "ideal"\n')
 PACKAGE_PARTS = ("render", "datasets", "model", "cli")  # pyproject.toml's package-dir, besides kpgen/
 RUN_CLI = ("import sys; import kpgen; from kpgen.cli.main import main; "
            "assert kpgen.__file__.startswith(sys.argv.pop(1)), kpgen.__file__; sys.argv[0] = 'kpgen'; main()")
@@ -71,7 +64,8 @@ class Checkout:
         knows_plain = subprocess.run(["git", "-C", str(ROOT), "grep", "-q", "colour_camera", self.commit, "--",
                                       "datasets"]).returncode == 0
         self.config = folder / f"scenes_{self.commit}.toml"
-        self.config.write_text(SCENES + (PLAIN if knows_plain and not photographic else ""))
+        scenes = PLAIN_CONFIG if knows_plain and not photographic else CONFIG
+        self.config.write_text("".join(f"{key} = {toml_value(value)}\n" for key, value in scenes.items()))
         self.pictures = "plain" if knows_plain and not photographic else "photographic" if knows_plain else "before issue 21"
         self.library = library
         self.keypoints = folder / f"first_{self.commit}" / "keypoints"
@@ -117,9 +111,7 @@ def main():
         raise SystemExit("--long must be more scenes than --short")
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        library = folder / "objects.toml"
-        library.write_text("\n".join(f'[[object]]\nid = {i}\nname = "{name}"\nmesh = "{path}"\n'
-                                     for i, (name, path) in enumerate(MESHES, 1)))
+        library = write_library(folder)
         checkouts = []
         try:
             for commit in args.commits:

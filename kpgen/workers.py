@@ -6,8 +6,8 @@ what has, and keeps only complete outputs.
 
 The pool is the parallelism: each worker's numerical libraries (OpenBLAS, OpenMP: numpy's
 matrix products, open3d) run one thread, unless the user's environment says otherwise.
-Their threads wait for work by spinning, so two workers with two threads each on two cores
-made photographic scenes 12 % slower than with one thread each (2026-12-22).
+Their threads wait for work by spinning: two workers with two threads each on two cores
+made 3.53 photographic scenes/s, with one thread each 4.10 (2026-12-22).
 """
 
 import os
