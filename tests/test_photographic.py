@@ -257,7 +257,7 @@ def test_mesh_materials_are_taken_from_the_file(tmp_path):
 
 
 FEATURES_OFF = {"shadows": False, "ambient_occlusion": 0.0, "specular": False, "environments": "uniform",
-                "tables": "patterns", "colour_camera": "ideal"}
+                "tables": "patterns", "colour_camera": "ideal", "untextured": "as_is"}
 
 
 @pytest.fixture(scope="module")
@@ -301,7 +301,7 @@ def test_shadows_only_darken(renderer, scene_objects):
     ("roughness", [0.2, 1.5], "roughness must lie in"), ("metallic_share", 2.0, "metallic_share"),
     ("environments", "/no/such/folder", "environments"), ("tables", "marble", "tables"),
     ("colour_camera", "nikon", "camera 'nikon'"), ("light_temperature_k", [100.0, 5000.0], "light_temperature_k"),
-    ("backgrounds", "/no/such/folder", "backgrounds")])
+    ("backgrounds", "/no/such/folder", "backgrounds"), ("untextured", "random", "untextured 'random'")])
 def test_bad_picture_settings_are_refused(key, value, message):
     from kpgen.datasets.synth.settings import settings_from_dict
     from kpgen.errors import InputError

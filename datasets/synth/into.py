@@ -21,6 +21,7 @@ import numpy as np
 from kpgen.datasets.store.shards import Sample, depth_to_mm, mm_to_depth
 from kpgen.datasets.synth.camera import apply_camera, camera_model
 from kpgen.datasets.synth.holefill import fill_depth
+from kpgen.datasets.synth.paint import painted_albedo
 from kpgen.datasets.synth.photo import sample_look, shadow_maps
 from kpgen.datasets.synth.placement import resting_pose
 from kpgen.datasets.synth.scene import Scene, drawn_distractors, drawn_objects, visible_box
@@ -175,7 +176,8 @@ def _composite(renderer, settings, instances, rendered, depth, real_depth, shows
             occlusion = ambient_occlusion(depth, K, radius, strength)
             before = ambient_occlusion(real_depth, K, radius, strength)
             added = np.minimum(1.0, occlusion / np.maximum(before, 1e-3))  # what the objects add to the photo's own
-    radiance = shade(rendered.rgb, surface, look.lights, look.ambient, rendered.instance, look.surfaces, visibility,
+    albedo = painted_albedo(rendered, K, [pose for _, pose in instances], look.paints)
+    radiance = shade(albedo, surface, look.lights, look.ambient, rendered.instance, look.surfaces, visibility,
                      occlusion)
     darkening = relative_lighting(surface, look.lights, look.ambient.level, visibility, added)
     photo = srgb_to_linear(frame.rgb)

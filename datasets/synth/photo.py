@@ -12,11 +12,12 @@ Everything drawn comes from the generator handed in, so a seed gives the same by
 """
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from kpgen.datasets.synth.camera import apply_camera, camera_model
+from kpgen.datasets.synth.paint import draw_paint, painted_albedo
 from kpgen.datasets.synth.rooms import random_room, room_environment, room_radiance
 from kpgen.render.environment import linear_to_srgb, lookup, srgb_to_linear
 from kpgen.render.occlusion import ambient_occlusion
@@ -33,7 +34,8 @@ class Look:
     """What a scene's picture is drawn with: ``lights`` (`Light`, camera frame), ``ambient``
     (`Ambient`), one `Surface` per rendered instance, shadow ``softness`` (px) per light, and
     what shows behind the scene: the ``room`` (a `Room`) seen from ``eye`` (3,), environment
-    frame, or else ``ambient.env`` at infinity, at ``exposure``; nothing when ``backdrop`` is False."""
+    frame, or else ``ambient.env`` at infinity, at ``exposure``; nothing when ``backdrop`` is False;
+    ``paints`` one `Paint` or None (as the mesh is) per rendered instance."""
 
     lights: list
     ambient: Ambient
@@ -43,6 +45,7 @@ class Look:
     room: object = None
     eye: np.ndarray = None
     exposure: float = 1.0
+    paints: list = field(default_factory=list)
 
 
 def backdrop_radiance(look: Look, K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -120,12 +123,20 @@ def sample_look(assets, settings, scene, models, rng) -> Look:
     rotation, eye = environment_rotation(scene.support, rng)
     surroundings = assets.surroundings(int(rng.integers(assets.surroundings_count()))) \
         if assets.surroundings_count() else None
+    paints = sample_paints(models, settings, rng)
     if surroundings is None:
-        return Look(lights, Ambient(level), surfaces, softness)
+        return Look(lights, Ambient(level), surfaces, softness, paints=paints)
     env, room = surroundings
     exposure = level + 0.5 * sum(light.intensity for light in lights)  # about the light on the table
     return Look(lights, Ambient(level, env, rotation), surfaces, softness, not assets.backgrounds, room, eye,
-                exposure)
+                exposure, paints)
+
+
+def sample_paints(models, settings, rng) -> list:
+    """One `Paint` per model whose mesh shows no appearance when ``settings.untextured`` is
+    "painted", else None (drawn last, so the other draws of a look do not depend on them)."""
+    painted = settings.untextured == "painted"
+    return [draw_paint(rng) if painted and not model.has_appearance else None for model in models]
 
 
 def shadow_maps(renderer, settings, instances, look: Look, surface, shape: tuple, rng, timer) -> list:
@@ -152,7 +163,8 @@ def photograph(renderer, settings, instances, rendered, K, look: Look, photo, rn
         with timer("occlusion"):
             occlusion = ambient_occlusion(depth, K, settings.occlusion_radius_m, settings.ambient_occlusion)
     with timer("shading"):
-        radiance = shade(rendered.rgb, surface, look.lights, look.ambient, rendered.instance, look.surfaces,
+        albedo = painted_albedo(rendered, K, [pose for _, pose in instances], look.paints)
+        radiance = shade(albedo, surface, look.lights, look.ambient, rendered.instance, look.surfaces,
                          visibility, occlusion)
         rows, cols = np.nonzero(depth <= 0)
         radiance[rows, cols] = (backdrop_radiance(look, K, rows, cols) if look.backdrop

@@ -26,6 +26,7 @@ ENVIRONMENTS = ("rooms", "uniform")
 INTO_OBJECTS = ("background", "labelled")
 REAL_INSTANCES = 16  # annotated instances a real frame may bring with into_objects = "labelled"
 TABLES = ("materials", "patterns")
+UNTEXTURED = ("painted", "as_is")
 ARRANGEMENTS = ("scatter", "staged")
 
 
@@ -47,7 +48,9 @@ class SceneSettings:
     ``ambient_occlusion`` its strength (0 = off) within ``occlusion_radius_m``; ``specular``
     turns GGX reflection on, with ``roughness`` drawn per object and ``metallic_share`` of
     them metal (a mesh's own material wins); lights of ``light_temperature_k``; ``colour_camera``
-    a `CameraModel` preset ("kinect", "ideal") or a camera TOML file.
+    a `CameraModel` preset ("kinect", "ideal") or a camera TOML file. ``untextured`` "painted"
+    gives each object whose mesh shows one flat colour or none a random paint in every scene
+    (`kpgen.datasets.synth.paint`), "as_is" renders it as its mesh is.
 
     ``into`` an imported real dataset whose frames the objects are rendered into (its camera
     replaces ``intrinsics``), its annotated objects ``into_objects`` "background" or
@@ -79,6 +82,7 @@ class SceneSettings:
     roughness: tuple = (0.25, 0.9)
     metallic_share: float = 0.1
     colour_camera: str = "kinect"
+    untextured: str = "painted"
     into: str = ""
     into_objects: str = "background"
     sensor: str = "structured_light"
@@ -219,6 +223,8 @@ def check_settings(settings: SceneSettings, source="config"):
         value = getattr(settings, name)
         if value not in names and not Path(value).is_dir():
             raise InputError(f"{name} {value!r} is neither one of {', '.join(names)} nor a folder", source)
+    if settings.untextured not in UNTEXTURED:
+        raise InputError(f"untextured {settings.untextured!r} is not one of {', '.join(UNTEXTURED)}", source)
     if settings.into_objects not in INTO_OBJECTS:
         raise InputError(f"into_objects {settings.into_objects!r} is not one of {', '.join(INTO_OBJECTS)}", source)
     if settings.into and settings.placement == "physics":
