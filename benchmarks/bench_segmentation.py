@@ -8,9 +8,10 @@ scenes only, and is scored by mask IoU on every real photo here with exact label
    setting serve both real test sets, and each test set's objects are hard distractors for the
    other's: the four YCB-Video objects of ``ycbv_0001`` (002_master_chef_can, 003_cracker_box,
    004_sugar_box, 006_mustard_bottle; ``textured_simple.obj``, whose ``texture_map.png`` is
-   absent, so they render untextured in one uniform grey, while the real ones are printed: the
-   network can tell them apart by shape alone, and their real IoU measures shape transfer
-   under a large colour gap) and the LM-O ape, can and duck (``bop_lmo_mini``, PLYs with vertex
+   absent, so their meshes show one uniform grey, while the real ones are printed; by default
+   the generator paints them anew in every scene, ``untextured = "painted"``: the network can
+   tell them apart by shape alone, and their real IoU measures shape transfer under a large
+   colour gap) and the LM-O ape, can and duck (``bop_lmo_mini``, PLYs with vertex
    colours). Keypoint files (needed by the generator and the importers, unused here): plain
    FPS, 8 mesh vertices, and the bounding-box corners. Expect small real figures: in a trial
    (60 ``all_on`` scenes, 420 steps) the held-out synthetic mIoU reached 0.66 and the real one
@@ -28,11 +29,11 @@ scenes only, and is scored by mask IoU on every real photo here with exact label
    objects, a Kinect at about 1 m) at 320x240 with YCB-Video's Kinect scaled by 1/2:
    ``all_on`` (the photographic defaults), one feature off each (``shadows``,
    ``ambient_occlusion``, ``specular``, ``environment`` = uniform light and pattern
-   backgrounds, ``table_materials`` = patterns, ``camera`` = the ideal colour camera) and
-   ``plain`` (all six off). Training seed s (1..``--seeds``) is the dataset seed of the
-   ``--scenes`` training scenes and 16 more held out (the last 16 samples of the same dataset:
-   other scenes, the same pools of rooms and distractor shapes) and the network's
-   initialisation: the same seed set for every setting.
+   backgrounds, ``table_materials`` = patterns, ``camera`` = the ideal colour camera,
+   ``paint`` = the grey meshes as they are) and ``plain`` (all seven off). Training seed s
+   (1..``--seeds``) is the dataset seed of the ``--scenes`` training scenes and 16 more held
+   out (the last 16 samples of the same dataset: other scenes, the same pools of rooms and
+   distractor shapes) and the network's initialisation: the same seed set for every setting.
 4. Model and budget, the same for every setting: a U-Net (a 4x4 stride-4 stem, four levels of
    widths 12-96, 0.28 M parameters), cross-entropy, Adam (lr 2e-3, cosine to 1e-4), ``--steps``
    steps of ``--batch`` whole 320x240 frames (``--crop`` for random crops), horizontal flips
@@ -44,11 +45,13 @@ scenes only, and is scored by mask IoU on every real photo here with exact label
    threads slow down several times when another job holds one of the two cores; ``--threads 1``
    is then the faster choice.
 5. Figures: per object, IoU of predicted class pixels against labelled pixels pooled over the
-   frames; mIoU, their mean over the seven objects. 95 % bootstrap intervals (1000 resamples,
+   frames; mIoU, their mean over the seven objects; and the objects IoU, class-agnostic (any
+   object predicted against any object labelled: whether the network finds the objects in a
+   real photo at all, apart from naming them). 95 % bootstrap intervals (1000 resamples,
    seeded): frames resampled with replacement within each real test set (so each resample
    holds all seven objects; the single LM-O frame adds no spread), and training seeds too when
-   there are several. The ablation compares each feature off with ``all_on``: "helps" or
-   "hurts" only where their intervals do not overlap, else "not shown to help"; beside it the
+   there are several. The ablation compares each feature off with ``all_on``, on both
+   figures: "helps" or "hurts" only where their intervals do not overlap, else "not shown to help"; beside it the
    paired difference (the same resamples for both) and its interval. With one seed (the
    default) the intervals hold the frame resampling alone, narrow for views of one scene, and
    leave out how much another training run would move the figure: verdicts need ``--seeds 3``
@@ -88,7 +91,8 @@ CAMERA = [1066.778 * SCALE, 1067.487 * SCALE, (312.9869 + 0.5) * SCALE - 0.5, (2
           320, 240]
 FEATURES = {"shadows": {"shadows": False}, "ambient_occlusion": {"ambient_occlusion": 0.0},
             "specular": {"specular": False}, "environment": {"environments": "uniform"},
-            "table_materials": {"tables": "patterns"}, "camera": {"colour_camera": "ideal"}}
+            "table_materials": {"tables": "patterns"}, "camera": {"colour_camera": "ideal"},
+            "paint": {"untextured": "as_is"}}
 SETTINGS = ["all_on", *FEATURES, "plain"]
 HELD_OUT = 16  # held-out synthetic scenes per setting and seed
 RESAMPLES = 1000
@@ -256,16 +260,18 @@ def batch(images: np.ndarray, labels: np.ndarray, size: int, crop: int, augment:
 
 
 def frame_counts(pred: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """(C,3) int64 per object class 1..C: (intersection, predicted, labelled) pixels of one frame;
-    pred, labels (H,W) class indices."""
+    """(C+1,3) int64 (intersection, predicted, labelled) pixels of one frame, per object class
+    1..C and last for "objects", any class against any class (class-agnostic); pred, labels
+    (H,W) class indices."""
     classes = np.arange(1, len(OBJECTS) + 1)[:, None]
     p, t = pred.reshape(1, -1) == classes, labels.reshape(1, -1) == classes
+    p, t = np.vstack([p, pred.reshape(1, -1) > 0]), np.vstack([t, labels.reshape(1, -1) > 0])
     return np.stack([(p & t).sum(1), p.sum(1), t.sum(1)], axis=1)
 
 
 @torch.inference_mode()
 def evaluate(net: nn.Module, frames: list, device: str, chunk: int = 8) -> np.ndarray:
-    """(F,C,3) `frame_counts` of ``net``'s argmax on each (rgb, labels) frame; frames of one
+    """(F,C+1,3) `frame_counts` of ``net``'s argmax on each (rgb, labels) frame; frames of one
     size go through the network ``chunk`` at a time."""
     net.eval()
     counts = [None] * len(frames)
@@ -288,16 +294,21 @@ def iou(counts: np.ndarray) -> np.ndarray:
 
 
 def miou(counts: np.ndarray) -> float:
-    """mIoU over the object classes labelled in (F,C,3) per-frame counts."""
-    pooled = counts.sum(0)
+    """mIoU over the object classes labelled in (F,C+1,3) per-frame counts."""
+    pooled = counts[:, :-1].sum(0)
     return float(np.mean(iou(pooled)[pooled[:, 2] > 0]))
+
+
+def objects_iou(counts: np.ndarray) -> float:
+    """The class-agnostic objects IoU of (F,C+1,3) per-frame counts."""
+    return float(iou(counts[:, -1].sum(0)))
 
 
 def bootstrap_draws(counts: np.ndarray, strata: np.ndarray, seed: int = 0, resamples: int = RESAMPLES) -> np.ndarray:
     """(resamples,) mIoU of resampled frames and seeds. counts (S,F,C,3) per training seed and
-    frame; frames are resampled with replacement within each stratum (``strata`` (F,) labels),
-    seeds with replacement. The draws depend only on the shapes, strata and ``seed``, so two
-    settings' draws are paired. mIoU is over the classes labelled in all frames."""
+    frame (C classes; the objects row alone gives the objects IoU); frames are resampled with
+    replacement within each stratum (``strata`` (F,) labels), seeds with replacement. The
+    draws depend only on the shapes, strata and ``seed``, so two settings' draws are paired. mIoU is over the classes labelled in all frames."""
     rng = np.random.default_rng(seed)
     n_seeds, n_frames = counts.shape[:2]
     weights = np.zeros((resamples, n_frames))
@@ -342,9 +353,11 @@ def train_and_score(train: list, held_out: list, real: list, args, seed: int) ->
             t = time.perf_counter()
             real_counts, synthetic_counts = evaluate(net, real, args.device), evaluate(net, held_out, args.device)
             curve.append({"step": step, "loss": round(loss.item(), 4), "real_miou": round(miou(real_counts), 4),
+                          "real_objects_iou": round(objects_iou(real_counts), 4),
                           "synthetic_miou": round(miou(synthetic_counts), 4)})
             eval_s += time.perf_counter() - t
-            print(f"    step {step}: loss {curve[-1]['loss']:.3f}, real mIoU {curve[-1]['real_miou']:.3f}, held-out "
+            print(f"    step {step}: loss {curve[-1]['loss']:.3f}, real mIoU {curve[-1]['real_miou']:.3f}, objects "
+                  f"{curve[-1]['real_objects_iou']:.3f}, held-out "
                   f"synthetic {curve[-1]['synthetic_miou']:.3f} ({time.perf_counter() - start:.0f} s)", flush=True)
     return {"real": real_counts, "synthetic": synthetic_counts, "curve": curve,
             "train_s": time.perf_counter() - start - eval_s, "eval_s": eval_s}
@@ -377,33 +390,45 @@ def mean_curve(curves: list) -> list:
 
 
 def summary(result: dict, strata: np.ndarray) -> dict:
-    """The figures of one setting (JSON-ready) and its bootstrap draws under key "draws"."""
-    draws = bootstrap_draws(result["real"], strata)
-    synthetic = bootstrap_draws(result["synthetic"], np.zeros(result["synthetic"].shape[1], int))
-    per_object = np.nanmean(iou(result["real"].sum(1)), axis=0)  # (C,) pooled per seed, mean over seeds
+    """The figures of one setting (JSON-ready) and its bootstrap draws of the real mIoU and
+    objects IoU under keys "draws" and "objects_draws"."""
+    draws = bootstrap_draws(result["real"][..., :-1, :], strata)
+    objects_draws = bootstrap_draws(result["real"][..., -1:, :], strata)
+    synthetic = bootstrap_draws(result["synthetic"][..., :-1, :], np.zeros(result["synthetic"].shape[1], int))
+    per_object = np.nanmean(iou(result["real"][..., :-1, :].sum(1)), axis=0)  # (C,) pooled per seed, mean over seeds
     curve = mean_curve(result["curves"])
     last = curve[-2:] if len(curve) > 1 else curve * 2
     return {"real_miou": round(float(np.mean([miou(c) for c in result["real"]])), 4), "real_interval": interval(draws),
+            "real_objects_iou": round(float(np.mean([objects_iou(c) for c in result["real"]])), 4),
+            "real_objects_interval": interval(objects_draws),
             "real_iou": {n: round(float(v), 4) for n, v in zip(NAMES, per_object)},
             "real_miou_ycbv": round(float(np.mean(per_object[:4])), 4),
             "real_miou_lmo": round(float(np.mean(per_object[4:])), 4),
             "synthetic_miou": round(float(np.mean([miou(c) for c in result["synthetic"]])), 4),
             "synthetic_interval": interval(synthetic), "curve": curve,
-            "last_change": {"real": round(last[1]["real_miou"] - last[0]["real_miou"], 4),
-                            "synthetic": round(last[1]["synthetic_miou"] - last[0]["synthetic_miou"], 4)},
-            "seconds": {k: round(result[f"{k}_s"], 1) for k in ("data", "train", "eval")}, "draws": draws}
+            "last_change": {key: round(last[1][key] - last[0][key], 4)
+                            for key in ("real_miou", "real_objects_iou", "synthetic_miou")},
+            "seconds": {k: round(result[f"{k}_s"], 1) for k in ("data", "train", "eval")}, "draws": draws,
+            "objects_draws": objects_draws}
+
+
+FIGURES = {"miou": ("real_miou", "real_interval", "draws"),
+           "objects_iou": ("real_objects_iou", "real_objects_interval", "objects_draws")}
 
 
 def ablation(rows: dict) -> dict:
-    """{feature or "plain": delta, its paired interval, verdict} against "all_on"."""
+    """{feature or "plain": {figure: delta, its paired interval, verdict}} against "all_on", for
+    the real mIoU and the real objects IoU."""
     base, out = rows["all_on"], {}
     for name, row in rows.items():
         if name == "all_on":
             continue
-        (lo, hi), (base_lo, base_hi) = row["real_interval"], base["real_interval"]
-        verdict = "helps" if base_lo > hi else "hurts" if base_hi < lo else "not shown to help"
-        out[name] = {"delta": round(base["real_miou"] - row["real_miou"], 4),
-                     "delta_interval": interval(base["draws"] - row["draws"]), "verdict": verdict}
+        out[name] = {}
+        for figure, (value, bounds, draws) in FIGURES.items():
+            (lo, hi), (base_lo, base_hi) = row[bounds], base[bounds]
+            verdict = "helps" if base_lo > hi else "hurts" if base_hi < lo else "not shown to help"
+            out[name][figure] = {"delta": round(base[value] - row[value], 4),
+                                 "delta_interval": interval(base[draws] - row[draws]), "verdict": verdict}
     return out
 
 
@@ -458,16 +483,21 @@ def main():
     frames = f"{args.crop} px crops" if args.crop else "whole frames"
     print(f"\nbudget: {args.steps} steps of batch {args.batch} ({frames}, {args.augment}), "
           f"{args.scenes} scenes per setting and seed, {args.seeds} seed(s), {args.device}")
-    print(f"{'setting':<18} {'real mIoU':>9} {'95 % interval':>15} {'ycbv':>6} {'lmo':>6} {'synth':>6} "
-          f"{'last d real':>11} {'last d syn':>10} {'min':>5}  gain of the feature(s) (all_on - this)")
+    print(f"{'setting':<18} {'real mIoU':>9} {'95 % interval':>15} {'ycbv':>6} {'lmo':>6} {'objects':>7} "
+          f"{'95 % interval':>15} {'synth':>6} {'last d real':>11} {'last d obj':>10} {'last d syn':>10} {'min':>5}")
     for name, row in rows.items():
-        v = verdicts.get(name)
-        versus = f"{v['delta']:+.3f} [{v['delta_interval'][0]:+.3f}, {v['delta_interval'][1]:+.3f}] " \
-                 f"{v['verdict']}" if v else ""
+        change = row["last_change"]
         print(f"{name:<18} {row['real_miou']:>9.3f} [{row['real_interval'][0]:.3f}, {row['real_interval'][1]:.3f}] "
-              f"{row['real_miou_ycbv']:>6.3f} {row['real_miou_lmo']:>6.3f} {row['synthetic_miou']:>6.3f} "
-              f"{row['last_change']['real']:>+11.3f} {row['last_change']['synthetic']:>+10.3f} "
-              f"{row['seconds']['total'] / 60:>5.1f}  {versus}")
+              f"{row['real_miou_ycbv']:>6.3f} {row['real_miou_lmo']:>6.3f} {row['real_objects_iou']:>7.3f} "
+              f"[{row['real_objects_interval'][0]:.3f}, {row['real_objects_interval'][1]:.3f}] "
+              f"{row['synthetic_miou']:>6.3f} {change['real_miou']:>+11.3f} {change['real_objects_iou']:>+10.3f} "
+              f"{change['synthetic_miou']:>+10.3f} {row['seconds']['total'] / 60:>5.1f}")
+    if verdicts:
+        print(f"\ngain of the feature(s), all_on - this, paired\n{'setting':<18} {'real mIoU':<40} real objects IoU")
+    for name, v in verdicts.items():
+        cells = [f"{f['delta']:+.3f} [{f['delta_interval'][0]:+.3f}, {f['delta_interval'][1]:+.3f}] {f['verdict']}"
+                 for f in v.values()]
+        print(f"{name:<18} {cells[0]:<40} {cells[1]}")
     if args.seeds == 1 and verdicts:
         print("note: one training seed, so the intervals resample frames only (views of one YCB-Video scene and "
               "one LM-O frame) and leave out the training spread; verdicts need --seeds 3 or more")
@@ -475,7 +505,7 @@ def main():
     for name, row in rows.items():
         print(f"{name:<18} " + " ".join(f"{row['real_iou'][n]:>15.3f}" for n in NAMES))
     for row in rows.values():
-        del row["draws"]
+        del row["draws"], row["objects_draws"]
     print(json.dumps({"benchmark": "segmentation", "scenes": args.scenes, "held_out_scenes": HELD_OUT,
                       "steps": args.steps, "batch": args.batch, "crop": args.crop, "augment": args.augment,
                       "resolution": CAMERA[4:], "seeds": args.seeds, "device": args.device,
