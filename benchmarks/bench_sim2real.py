@@ -1,189 +1,387 @@
-"""Sim-to-real figure of merit: does a generator setting make a network better on real frames?
+"""Sim-to-real figure of merit: does a generator setting make the FFB6D network better on real frames?
 
-1. The four objects of ``ycbv_mini`` (002_master_chef_can, 003_cracker_box, 004_sugar_box,
-   006_mustard_bottle) under their YCB-Video class ids, from their shipped meshes. Their
-   texture file is absent, so they render in the meshes' own vertex colours, one uniform grey
-   (0.753) for all four: appearance does not tell them apart, the synthetic and the real
-   objects differ in colour, and the settings compete on geometry, clutter and sensor alone.
-   Keypoints: `kpgen select` (shading, 8) once, shared by every setting and the real frames.
-2. Per generator setting (``--settings``; default: today's defaults, the ``ycbv`` preset (staged
-   table scenes), the ``ycbv`` preset with its objects poured in loose piles by physics instead,
-   ``placement = "physics"``, ``occlusion = 0.3``): ``--train-scenes`` synthetic
-   scenes (seed 1), 16 for validation (seed 2) and ``--test-scenes`` held out (seed 3), all at
-   160x120 with YCB-Video's camera scaled by 1/4, the size the real 640x480 frames are scaled
-   down to for the network.
-3. The budget, the same for every setting: the tiny network trained for ``--steps`` steps of
-   batch 8 (2048 points) at 160x120, the rest of `TrainConfig` at its defaults; the last
-   checkpoint is evaluated.
-4. ADD-S AUC and ADD(S) AUC (VOCap, 0 to 10 cm, as YCB-Video reports them) of each trained network on
-   the five real ``ycbv_mini`` frames (imported with ``from-ycbv``, the same keypoints) and on
-   its own held-out synthetic scenes; beside them, per setting, a constant prediction (each
-   object's mean training pose, whatever the image) on the real frames, and once the oracle
-   (ground-truth labels and offsets through the same voting and fitting) on the real frames.
-   Also per setting how far its scenes' statistics are from the real frames' (`shards stats`).
+The pose network's counterpart of ``bench_segmentation.py``, with its library, real test set
+and settings:
 
-    python benchmarks/bench_sim2real.py [--steps 1200] [--train-scenes 300] [--keep DIR]
+1. Library: the seven objects of ``bench_segmentation`` (ids 1-7): the four YCB-Video objects
+   of ``ycbv_0001``, whose meshes show one grey (their texture file is absent; the generator
+   paints them, ``untextured = "painted"``), and the LM-O ape, can and duck. Keypoints: 8 mesh
+   vertices by farthest point sampling, the same for every setting.
+2. Real test set, 21 frames: the 20 frames of YCB-Video video 0001 and LM-O scene 2 frame 3 (the
+   one LM-O frame with depth), imported by ``from-ycbv`` and ``from-bop``.
+3. Settings (``--settings``): ``all_on`` (the photographic defaults), each realism feature off
+   alone (``shadows``, ``ambient_occlusion``, ``specular``, ``environment``,
+   ``table_materials``, ``camera``, ``paint``) and ``plain`` (all off), in the ``ycbv`` preset's
+   staged table scenes. Per setting and training seed s (1..``--seeds``): ``--scenes`` training
+   scenes of dataset seed s and 16 held out (seed 1000 + s), which are also the trainer's
+   validation frames (the last checkpoint is scored, so they select nothing).
+4. Budget (``--device``), the same for every setting: on a CPU the tiny network, 900 steps of
+   batch 8 at 160x120 (YCB-Video's Kinect scaled by 1/4), 240 scenes: about 13 min per setting
+   on 2 quiet cores, the scenes included; on ``cuda`` the full network (``ycb`` preset), 6000
+   steps at 320x240, 1000 scenes. The rest of `TrainConfig` at its defaults (augmentation on),
+   one triangular learning-rate cycle over the budget. The run is trained in ``--curve-points``
+   equal parts (resumed from ``last.pt``), and each part's checkpoint is scored on the real and
+   the held-out frames: the learning curve, whose last change shows whether the budget was enough.
+5. Figures, on the real frames and the held-out synthetic ones: ADD-S AUC and ADD(S) AUC (VOCap,
+   0 to 10 cm, as YCB-Video reports them); the segmentation of the network's point labels, per
+   object IoU over the sampled points, their mean (mIoU) and the class-agnostic objects IoU;
+   the keypoint error, mean distance of the voted keypoints to the true ones, cm, over the
+   instances found. 95 % bootstrap intervals (1000 resamples, seeded, paired between
+   settings): frames resampled within each real test set, training seeds too. Baselines on
+   the real frames: a constant pose (each object's mean training pose, whatever the image)
+   and the oracle (true labels and offsets through the same voting and fitting).
+6. The ablation compares each setting with ``all_on`` on the real ADD-S AUC, point mIoU and
+   keypoint error: "helps" or "hurts" only where the intervals do not overlap, else "not shown
+   to help", beside the paired difference and its interval.
 
-Five real frames (20 instances) make a coarse figure: a difference of a few AUC points is noise.
+    python benchmarks/bench_sim2real.py [--settings all_on,plain] [--seeds 1] [--device cpu|cuda]
+        [--steps N] [--scenes N] [--curve-points 4] [--keep DIR]
+
+Prints the tables and ends with one JSON line of all the figures.
 """
 
 import argparse
 import json
-import os
+import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-YCBV = ROOT.parent / "shared" / "assets" / "ycbv_mini"
-OBJECTS = ("002_master_chef_can", "003_cracker_box", "004_sugar_box", "006_mustard_bottle")
-CAMERA = [266.6945, 266.8718, 77.8717, 59.9527, 160, 120]  # YCB-Video's Kinect at 640x480 scaled by 1/4 as
-# the network scales the real frames (`scaled_intrinsics`: edges kept)
-RESOLUTION = (CAMERA[5], CAMERA[4])
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_segmentation as segmentation  # noqa: E402  (the library, real frames, settings and intervals)
+
+HELD_OUT = 16
+KINECT = (1066.778, 1067.487, 312.9869, 241.3109)  # YCB-Video's colour camera at 640x480
+BUDGETS = {"cpu": {"preset": "tiny", "steps": 900, "scenes": 240, "scale": 0.25, "n_points": 2048},
+           "cuda": {"preset": "ycb", "steps": 6000, "scenes": 1000, "scale": 0.5, "n_points": 0}}
 BATCH = 8
+# figure -> (what it is called, higher is better)
+ABLATED = {"adds_auc": ("real ADD-S AUC", True), "point_miou": ("real point mIoU", True),
+           "keypoint_error_cm": ("real keypoint error, cm", False)}
 
 
-def generator_settings(names: list) -> dict:
-    """{name: settings table} of the settings to compare (module docstring)."""
-    from kpgen.datasets.synth.presets import preset
-
-    known = {"defaults": {}, "ycbv": preset("ycbv"),
-             "ycbv-physics": {**preset("ycbv"), "placement": "physics", "arrangement": "scatter", "occlusion": 0.3}}
-    unknown = [n for n in names if n not in known]
-    if unknown:
-        sys.exit(f"bench_sim2real: unknown settings {', '.join(unknown)}; known: {', '.join(known)}")
-    return {name: {**known[name], "intrinsics": CAMERA} for name in names}
+def camera(scale: float) -> list:
+    """[fx, fy, cx, cy, width, height] of YCB-Video's Kinect scaled by ``scale``, edges kept."""
+    fx, fy, cx, cy = KINECT
+    return [fx * scale, fy * scale, (cx + 0.5) * scale - 0.5, (cy + 0.5) * scale - 0.5,
+            round(640 * scale), round(480 * scale)]
 
 
-def write_library(root: Path) -> Path:
-    """objects.toml of the four objects, ids as in YCB-Video's classes.txt."""
-    classes = (YCBV / "classes.txt").read_text().split()
-    lines = [f'[[object]]\nid = {classes.index(name) + 1}\nname = "{name}"\n'
-             f'mesh = "{YCBV / "models" / name / "textured_simple.obj"}"\nunits = "m"\n' for name in OBJECTS]
-    path = root / "objects.toml"
-    path.write_text("\n".join(lines))
-    return path
+# =========================================================================== training
 
 
-def make_scenes(root: Path, library: Path, settings: dict, counts: dict, keypoints: Path, workers: int) -> dict:
-    """{split: dataset folder} of train (seed 1), val (2) and test (3) scenes of ``settings``;
-    the keypoint files are computed into ``keypoints`` once and copied into every dataset."""
-    import shutil
+def train_parts(train: Path, held: Path, run: Path, budget: dict, seed: int, parts: int):
+    """Train ``budget``'s network on ``train`` in ``parts`` equal parts, resuming from ``last.pt``;
+    yields (step, seconds of training) after each part, its checkpoint at ``run/last.pt``."""
+    from kpgen.model.settings import TrainConfig
+    from kpgen.model.train.trainer import train as train_network
 
-    from kpgen.datasets.synth.generate import Job, generate
-    from kpgen.datasets.synth.settings import settings_from_dict
-
-    folders = {}
-    for split, seed in (("train", 1), ("val", 2), ("test", 3)):
-        out = root / split
-        out.mkdir(parents=True)
-        if keypoints.is_dir():
-            shutil.copytree(keypoints, out / "keypoints")
-        generate(Job(library=library, out=out, num_scenes=counts[split], settings=settings_from_dict(settings),
-                     seed=seed, shard_size=500, workers=workers))
-        if not keypoints.is_dir():
-            shutil.copytree(out / "keypoints", keypoints)
-        folders[split] = out
-    return folders
+    steps, size = budget["steps"], camera(budget["scale"])
+    for part in range(1, parts + 1):
+        step = round(steps * part / parts)
+        config = TrainConfig(preset=budget["preset"], max_steps=step, batch_size=BATCH, workers=2,
+                             resolution=(size[5], size[4]), n_points=budget["n_points"],
+                             cycle_steps=max(10, steps // 2), lr_max=2e-3, lr_min=1e-4, validate_every=steps,
+                             checkpoint_every=step, seed=seed)
+        start = time.perf_counter()
+        train_network([train], held, run, config, resume=part > 1, progress=False)
+        yield step, time.perf_counter() - start
 
 
-def import_real(root: Path, keypoints: Path) -> Path:
-    """The five ycbv_mini frames as shards, with the keypoint files of the synthetic library
-    (``keypoints``, the generate cache: NAME_8_kps.txt and NAME_corners.txt side by side)."""
-    from kpgen.datasets.convert.from_ycbv import from_ycbv
-    from kpgen.render.renderer import shared_renderer
+# =========================================================================== scoring
 
-    out = root / "real"
-    from_ycbv(YCBV, out, shared_renderer(), split="all", keypoints_dir=keypoints)
+
+def frame_scores(checkpoint: Path, folder: Path, constant: dict | None = None) -> list:
+    """Per frame of the dataset ``folder``: {"records": the `score_frame` records of the
+    checkpoint's poses (with keypoint errors), "points": `segmentation.frame_counts` of its
+    point labels (C+1,3)}, and "constant": the records of the poses ``constant`` (obj_id ->
+    (R, t)) when given."""
+    import torch
+
+    from kpgen.datasets.store.shards import Dataset, frame_ids, mm_to_depth, read_sample
+    from kpgen.model.data.dataset import FFB6DDataset, collate
+    from kpgen.model.eval.evaluate import estimate_dict, score_frame, true_keypoints
+    from kpgen.model.net.config import pipeline_config
+    from kpgen.model.net.inputs import FFB6DInputs
+    from kpgen.model.pose.estimator import PoseEstimator
+
+    estimator = PoseEstimator.from_checkpoint(checkpoint)
+    dataset = Dataset(folder)
+    to_library = library_ids(dataset)
+    points = FFB6DDataset([folder], pipeline_config(estimator.config), augment=None)
+    scores = []
+    for index, frame in enumerate(frame_ids(dataset)):
+        sample = read_sample(dataset, index, skip=("depth",))
+        sample.obj_id = to_library[sample.obj_id]
+        estimates = [estimate_dict(e) for e in estimator.estimate(sample.rgb, mm_to_depth(sample.depth_filled),
+                                                                  sample.K, folder)]
+        score = {"records": score_frame(frame, sample, estimates, estimator.objects,
+                                        true_keypoints(sample, estimator.objects))}
+        item = points[index]
+        with torch.no_grad():
+            out = estimator.net(FFB6DInputs.from_batch(collate([item])).to(estimator.device))
+        score["points"] = segmentation.frame_counts(out["seg"][0].argmax(0).cpu().numpy(), to_library[item["labels"]])
+        if constant is not None:
+            guesses = [{"obj_id": o, "R": constant[o][0], "t": constant[o][1], "score": 1.0}
+                       for o in sorted(set(int(i) for i in sample.obj_id)) if o in constant]
+            score["constant"] = score_frame(frame, sample, guesses, estimator.objects)
+        scores.append(score)
+    return scores
+
+
+def library_ids(dataset) -> np.ndarray:
+    """(max id + 1,) int64: a dataset's object id -> the library's (by name; 0 stays 0). The real
+    frames keep their datasets' own ids (YCB-Video's class ids, BOP's), which clash."""
+    index = {name: k for k, (name, _, _, _) in enumerate(segmentation.OBJECTS, 1)}
+    lut = np.zeros(max(int(o["id"]) for o in dataset.objects) + 1, np.int64)
+    for entry in dataset.objects:
+        lut[int(entry["id"])] = index[entry["name"]]
+    return lut
+
+
+def pose_figures(records: list) -> dict:
+    """ADD-S AUC, ADD(S) AUC (VOCap, percent) and the mean keypoint error (cm) of records."""
+    from kpgen.model.eval import metrics
+
+    adds = metrics.as_errors([r["adds"] for r in records])
+    add_s = metrics.as_errors([r["adds"] if r["symmetric"] else r["add"] for r in records])
+    found = [r["keypoint_error"] for r in records if "keypoint_error" in r]
+    return {"adds_auc": metrics.auc(adds), "add_s_auc": metrics.auc(add_s),
+            "keypoint_error_cm": 100.0 * float(np.mean(found)) if found else float("nan")}
+
+
+def figures(frames: list) -> dict:
+    """The figures of frames (a list of `frame_scores` entries, of any seeds)."""
+    counts = np.stack([f["points"] for f in frames])
+    found = pose_figures([r for f in frames for r in f["records"]])
+    return {**found, "point_miou": segmentation.miou(counts), "point_objects_iou": segmentation.objects_iou(counts)}
+
+
+def resamples(seeds: int, strata: np.ndarray, count: int = segmentation.RESAMPLES, seed: int = 0) -> list:
+    """``count`` bootstrap draws, each a list of (training seed, frame) pairs: seeds with
+    replacement, and frames with replacement within each stratum (``strata`` (F,) labels), the
+    same frames for every drawn seed. The same for every setting of one run: paired."""
+    rng = np.random.default_rng(seed)
+    groups = [np.flatnonzero(strata == s) for s in np.unique(strata)]
+    draws = []
+    for _ in range(count):
+        frames = np.concatenate([g[rng.integers(len(g), size=len(g))] for g in groups])
+        draws.append([(int(s), int(f)) for s in rng.integers(seeds, size=seeds) for f in frames])
+    return draws
+
+
+def bootstrap(per_seed: list, draws: list) -> dict:
+    """figure -> (resamples,) values of `figures` over each draw of `resamples`; per_seed[s][f]
+    the `frame_scores` entry of seed s and frame f."""
+    values = [figures([per_seed[s][f] for s, f in draw]) for draw in draws]
+    return {k: np.array([v[k] for v in values]) for k in values[0]}
+
+
+def interval(values: np.ndarray) -> list:
+    """[2.5 %, 97.5 %] percentiles of the finite values, rounded; [None, None] when there are none
+    (no instance found, so no keypoint error)."""
+    finite = values[np.isfinite(values)]
+    return [rounded(v) for v in np.percentile(finite, [2.5, 97.5])] if len(finite) else [None, None]
+
+
+def rounded(value, digits: int = 3):
+    """``value`` rounded, None when it is not finite (JSON has no NaN)."""
+    return round(float(value), digits) if np.isfinite(value) else None
+
+
+# =========================================================================== one setting
+
+
+def run_setting(name: str, root: Path, library: Path, real: list, args) -> dict:
+    """Scenes, training, learning curve and scores of one setting over seeds 1..args.seeds."""
+    from bench_train_tiny import mean_poses
+
+    settings = {**segmentation.scene_settings(name), "intrinsics": camera(args.budget["scale"])}
+    runs, seconds = [], {"data": 0.0, "train": 0.0, "eval": 0.0}
+    for seed in range(1, args.seeds + 1):
+        start = time.perf_counter()
+        folder = root / name / f"seed{seed}"
+        train = segmentation.make_scenes(folder / "train", library, settings, args.budget["scenes"], seed,
+                                         args.workers)
+        held = segmentation.make_scenes(folder / "held", library, settings, HELD_OUT, 1000 + seed, args.workers)
+        seconds["data"] += time.perf_counter() - start
+        curve = []
+        for step, train_s in train_parts(train, held, folder / "run", args.budget, seed, args.curve_points):
+            seconds["train"] += train_s
+            start = time.perf_counter()
+            checkpoint = folder / "run" / "last.pt"
+            constant = mean_poses(train) if step == args.budget["steps"] else None
+            scores = {"real": [s for f in real for s in frame_scores(checkpoint, f, constant)],
+                      "held_out": frame_scores(checkpoint, held)}
+            seconds["eval"] += time.perf_counter() - start
+            point = {"step": step, **{f"{split}_{k}": rounded(v) for split, frames in scores.items()
+                                      for k, v in figures(frames).items()}}
+            curve.append(point)
+            print(f"    {name} seed {seed} step {step}: real ADD-S AUC {point['real_adds_auc']}, point mIoU "
+                  f"{point['real_point_miou']}, keypoint error {point['real_keypoint_error_cm']} cm; held-out "
+                  f"ADD-S AUC {point['held_out_adds_auc']} ({seconds['train'] / 60:.1f} min training)", flush=True)
+        runs.append({"scores": scores, "curve": curve})
+        if not args.keep:
+            shutil.rmtree(folder)
+    return {"runs": runs, "seconds": {k: round(v, 1) for k, v in seconds.items()}}
+
+
+def summary(result: dict, draws: list, held_draws: list) -> dict:
+    """The figures of one setting (JSON-ready), with the real draws under "draws"."""
+    runs = result["runs"]
+    real = [r["scores"]["real"] for r in runs]
+    held = [r["scores"]["held_out"] for r in runs]
+    constant = [r for frames in real for f in frames for r in f["constant"]]
+    real_draws, held_out_draws = bootstrap(real, draws), bootstrap(held, held_draws)
+    curve = mean_curve([r["curve"] for r in runs])
+    last = curve[-2:] if len(curve) > 1 else curve * 2
+    return {"real": {k: rounded(v) for k, v in figures([f for frames in real for f in frames]).items()},
+            "real_intervals": {k: interval(v) for k, v in real_draws.items()},
+            "real_per_object_iou": per_object_iou(real),
+            "held_out": {k: rounded(v) for k, v in figures([f for frames in held for f in frames]).items()},
+            "held_out_intervals": {k: interval(v) for k, v in held_out_draws.items()},
+            "constant_real": {k: rounded(v) for k, v in pose_figures(constant).items() if k != "keypoint_error_cm"},
+            "curve": curve, "last_change": {k: difference(last[1][k], last[0][k]) for k in last[0] if k != "step"},
+            "seconds": result["seconds"], "draws": real_draws}
+
+
+def mean_curve(curves: list) -> list:
+    """The per-step mean over seeds of learning curves (lists of {step, figure: value or None})."""
+    return [{k: points[0][k] if k == "step" else rounded(np.mean([np.nan if p[k] is None else p[k] for p in points]))
+             for k in points[0]} for points in zip(*curves)]
+
+
+def difference(a, b):
+    """a - b, rounded; None when either is None."""
+    return None if a is None or b is None else rounded(a - b)
+
+
+def per_object_iou(real: list) -> dict:
+    """name -> point IoU of each object over the real frames, mean over seeds."""
+    pooled = np.stack([np.stack([f["points"] for f in frames])[:, :-1].sum(0) for frames in real])  # (S,C,3)
+    return {n: rounded(v) for n, v in zip(segmentation.NAMES, np.nanmean(segmentation.iou(pooled), axis=0))}
+
+
+def ablation(rows: dict) -> dict:
+    """{setting: {figure: delta (all_on - setting), its paired interval, verdict}} for `ABLATED`."""
+    base, out = rows["all_on"], {}
+    for name, row in rows.items():
+        if name == "all_on":
+            continue
+        out[name] = {}
+        for figure, (_, higher) in ABLATED.items():
+            (lo, hi), (base_lo, base_hi) = row["real_intervals"][figure], base["real_intervals"][figure]
+            if None in (lo, base_lo):
+                out[name][figure] = {"delta": None, "delta_interval": [None, None], "verdict": "not measured"}
+                continue
+            better, worse = (base_lo > hi, base_hi < lo) if higher else (base_hi < lo, base_lo > hi)
+            verdict = "helps" if better else "hurts" if worse else "not shown to help"
+            out[name][figure] = {"delta": rounded(base["real"][figure] - row["real"][figure]),
+                                 "delta_interval": interval(base["draws"][figure] - row["draws"][figure]),
+                                 "verdict": verdict}
     return out
 
 
-def train_budget(folders: dict, run: Path, steps: int, workers: int) -> float:
-    """Train the tiny network for ``steps`` steps; wall seconds."""
-    from kpgen.model.settings import TrainConfig
-    from kpgen.model.train.trainer import train
-
-    config = TrainConfig(preset="tiny", max_steps=steps, batch_size=BATCH, workers=workers, resolution=RESOLUTION,
-                         n_points=2048,
-                         cycle_steps=max(10, steps // 2), lr_max=2e-3, lr_min=1e-4, validate_every=steps,
-                         checkpoint_every=steps)
-    start = time.perf_counter()
-    train([folders["train"]], folders["val"], run, config, progress=False)
-    return time.perf_counter() - start
+# =========================================================================== main
 
 
-def figures(summary: dict) -> dict:
-    row = summary["all"]
-    return {"adds_auc": round(float(row["adds_auc"]), 2), "add_s_auc": round(float(row["add_s_auc"]), 2)}
+def oracle(real: list) -> dict:
+    """{test set: ADD-S AUC, ADD(S) AUC} of the true labels and offsets through the same voting."""
+    from bench_train_tiny import oracle_auc
+
+    return {Path(f).name: {k: round(float(v), 1) for k, v in oracle_auc(f).items() if k in ("adds_auc", "add_s_auc")}
+            for f in real}
 
 
-def statistics_gap(synthetic: Path, real: Path) -> dict:
-    """Share below 0.9 visible, median distance, instances per frame of ``synthetic``, and its
-    Wasserstein-1 distances to ``real`` in visible fraction and distance."""
-    from kpgen.datasets.analysis.stats import compare, dataset_stats, scene_values
+def cell(value, bounds=None, digits: int = 1) -> str:
+    """"value [low, high]" with ``digits`` decimals, "n/a" for what was not measured."""
+    def number(v):
+        return "n/a" if v is None else f"{v:.{digits}f}"
 
-    found, target = scene_values(synthetic), scene_values(real)
-    summary, distances = dataset_stats(found)["summary"], compare(found, target)["distances"]
-    return {"visible_below_0.9": round(summary["visible_below_0.9"], 3),
-            "median_distance_m": round(summary["median_distance_m"], 3),
-            "instances_per_frame": round(summary["mean_instances_per_frame"], 2),
-            "w1_visib_fract": round(distances["visib_fract"]["wasserstein"], 3),
-            "w1_distance_m": round(distances["distance_m"]["wasserstein"], 3)}
+    return number(value) + (f" [{number(bounds[0])}, {number(bounds[1])}]" if bounds else "")
+
+
+def print_tables(rows: dict, verdicts: dict, args):
+    budget = args.budget
+    print(f"\nbudget: {budget['steps']} steps of batch {BATCH}, {budget['preset']} network at "
+          f"{camera(budget['scale'])[4]}x{camera(budget['scale'])[5]}, {budget['scenes']} scenes per setting and "
+          f"seed, {args.seeds} seed(s), {args.device}")
+    print(f"{'setting':<18} {'real ADD-S AUC':<20} {'ADD(S)':>6} {'point mIoU':<21} {'objects':>7} "
+          f"{'keypoint error cm':<20} {'const':>6} {'held ADD-S':>10} {'held mIoU':>9} {'last d':>7} {'min':>5}")
+    for name, row in rows.items():
+        real, bounds, change = row["real"], row["real_intervals"], row["last_change"]["real_adds_auc"]
+        print(f"{name:<18} {cell(real['adds_auc'], bounds['adds_auc']):<20} {cell(real['add_s_auc']):>6} "
+              f"{cell(real['point_miou'], bounds['point_miou'], 3):<21} {cell(real['point_objects_iou'], digits=3):>7} "
+              f"{cell(real['keypoint_error_cm'], bounds['keypoint_error_cm']):<20} "
+              f"{cell(row['constant_real']['adds_auc']):>6} {cell(row['held_out']['adds_auc']):>10} "
+              f"{cell(row['held_out']['point_miou'], digits=3):>9} {cell(change):>7} "
+              f"{sum(row['seconds'].values()) / 60:>5.1f}")
+    if verdicts:
+        print(f"\ngain of the feature(s), all_on - this, paired\n{'setting':<18} " +
+              " ".join(f"{label:<42}" for label, _ in ABLATED.values()))
+    for name, figures_of in verdicts.items():
+        cells = [f"{cell(v['delta'], v['delta_interval'], 3)} {v['verdict']}" for v in figures_of.values()]
+        print(f"{name:<18} " + " ".join(f"{c:<42}" for c in cells))
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--settings", default="defaults,ycbv,ycbv-physics")
-    parser.add_argument("--steps", type=int, default=1200, help="training steps of batch 8 per setting")
-    parser.add_argument("--train-scenes", type=int, default=300)
-    parser.add_argument("--test-scenes", type=int, default=40)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--keep", type=Path, help="keep the data and the runs in this folder")
+    parser.add_argument("--settings", default=",".join(segmentation.SETTINGS),
+                        help=f"comma-separated, of {', '.join(segmentation.SETTINGS)}")
+    parser.add_argument("--device", choices=sorted(BUDGETS), default="cpu", help="the budget, and where it trains")
+    parser.add_argument("--steps", type=int, help="training steps (default: the device's budget)")
+    parser.add_argument("--scenes", type=int, help="training scenes per setting and seed (default: the budget's)")
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds per setting")
+    parser.add_argument("--curve-points", type=int, default=4, help="checkpoints scored along the training")
+    parser.add_argument("--workers", type=int, default=2, help="scene generation processes")
+    parser.add_argument("--keep", type=Path, help="keep the scenes, runs and real shards in this folder")
     args = parser.parse_args()
-    if not (YCBV / "classes.txt").is_file():
-        sys.exit(f"bench_sim2real: shared assets missing: {YCBV}")
-    sys.path.insert(0, str(Path(__file__).parent))
-    from bench_train_tiny import constant_auc, oracle_auc
-    from kpgen.model.eval.evaluate import evaluate_checkpoint
+    names = args.settings.split(",")
+    unknown = [n for n in names if n not in segmentation.SETTINGS]
+    if unknown:
+        sys.exit(f"bench_sim2real: unknown settings {', '.join(unknown)}; known: {', '.join(segmentation.SETTINGS)}")
+    if not all(mesh.is_file() for _, _, mesh, _ in segmentation.OBJECTS):
+        sys.exit(f"bench_sim2real: shared assets missing under {segmentation.ASSETS}")
+    import torch
 
-    root = args.keep or Path(tempfile.mkdtemp())
+    from kpgen.datasets.store.shards import Dataset
+
+    if args.device == "cuda" and not torch.cuda.is_available():
+        sys.exit("bench_sim2real: --device cuda, but torch sees no CUDA device")
+    args.budget = {**BUDGETS[args.device], **{k: v for k, v in (("steps", args.steps), ("scenes", args.scenes)) if v}}
+
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bench_sim2real_"))
     root.mkdir(parents=True, exist_ok=True)
-    library, keypoints = write_library(root), root / "keypoints"
-    counts = {"train": args.train_scenes, "val": 16, "test": args.test_scenes}
-    rows, real = [], None
-    for name, settings in generator_settings(args.settings.split(",")).items():
-        start = time.perf_counter()
-        folders = make_scenes(root / name, library, settings, counts, keypoints, args.workers)
-        data_s = time.perf_counter() - start
-        real = real or import_real(root, keypoints)
-        train_s = train_budget(folders, root / name / "run", args.steps, args.workers)
-        checkpoint = root / name / "run" / "last.pt"
-        row = {"setting": name, "data_s": round(data_s, 1), "train_s": round(train_s, 1),
-               "real": figures(evaluate_checkpoint(checkpoint, real, root / name / "eval_real")),
-               "synthetic": figures(evaluate_checkpoint(checkpoint, folders["test"], root / name / "eval_synthetic")),
-               "constant_real": figures({"all": constant_auc(folders["train"], real, root / name)}),
-               "statistics": statistics_gap(folders["train"], real)}
-        rows.append(row)
-        print(f"{name}: data {data_s:.0f} s, training {train_s / 60:.1f} min; real ADD-S AUC "
-              f"{row['real']['adds_auc']:.1f} (constant {row['constant_real']['adds_auc']:.1f}), held-out synthetic "
-              f"{row['synthetic']['adds_auc']:.1f}", flush=True)
-    oracle = figures({"all": oracle_auc(real)})
-    print(f"\nbudget: {args.steps} steps of batch {BATCH} at {RESOLUTION[1]}x{RESOLUTION[0]}, tiny network, "
-          f"{args.train_scenes} training scenes per setting, on {os.cpu_count()} CPUs")
-    print(f"{'setting':<16} {'real ADD-S':>10} {'real ADD(S)':>11} {'const ADD-S':>11} {'synth ADD-S':>11} "
-          f"{'<0.9 vis':>8} {'dist m':>7} {'W1 vis':>7} {'W1 dist':>7}")
-    for row in rows:
-        s = row["statistics"]
-        print(f"{row['setting']:<16} {row['real']['adds_auc']:>10.1f} {row['real']['add_s_auc']:>11.1f} "
-              f"{row['constant_real']['adds_auc']:>11.1f} {row['synthetic']['adds_auc']:>11.1f} "
-              f"{s['visible_below_0.9']:>8.2f} {s['median_distance_m']:>7.2f} {s['w1_visib_fract']:>7.3f} "
-              f"{s['w1_distance_m']:>7.3f}")
-    print(f"oracle on the real frames (ground-truth labels and offsets): ADD-S AUC {oracle['adds_auc']:.1f}, "
-          f"ADD(S) AUC {oracle['add_s_auc']:.1f}")
-    print(json.dumps({"benchmark": "sim2real", "steps": args.steps, "batch": BATCH,
-                      "resolution": list(RESOLUTION), "train_scenes": args.train_scenes,
-                      "real_frames": 5, "rows": rows, "oracle_real": oracle}))
+    keypoints = segmentation.write_keypoints(root / "keypoints")
+    library = segmentation.write_library(root, keypoints)
+    folders = segmentation.import_real(root, keypoints)
+    real = [folders["ycbv"], folders["lmo"]]
+    counts = {k: len(Dataset(f)) for k, f in folders.items()}
+    strata = np.array([0] * counts["ycbv"] + [1] * counts["lmo"])
+    draws = resamples(args.seeds, strata)
+    held_draws = resamples(args.seeds, np.zeros(HELD_OUT, int))
+
+    rows = {}
+    for name in names:
+        rows[name] = summary(run_setting(name, root, library, real, args), draws, held_draws)
+    verdicts = ablation(rows) if "all_on" in rows and len(rows) > 1 else {}
+    print_tables(rows, verdicts, args)
+    baseline = oracle(real)
+    print("oracle on the real frames (true labels and offsets): " +
+          ", ".join(f"{k} ADD-S AUC {v['adds_auc']:.1f}" for k, v in baseline.items()))
+    print("\nreal point IoU per object\n" + f"{'setting':<18} " + " ".join(f"{n:>15}" for n in segmentation.NAMES))
+    for name, row in rows.items():
+        print(f"{name:<18} " + " ".join(f"{row['real_per_object_iou'][n]:>15.3f}" for n in segmentation.NAMES))
+    for row in rows.values():
+        del row["draws"]
+    print(json.dumps({"benchmark": "sim2real", "device": args.device, "budget": args.budget, "batch": BATCH,
+                      "seeds": args.seeds, "real_frames": counts, "held_out_scenes": HELD_OUT,
+                      "objects": segmentation.NAMES, "settings": rows, "ablation": verdicts, "oracle_real": baseline}))
+    if not args.keep:
+        shutil.rmtree(root)
 
 
 if __name__ == "__main__":

@@ -87,20 +87,28 @@ def oracle_auc(test: Path) -> dict:
     return metrics.per_object_table(records)["all"]
 
 
-def constant_auc(train: Path, test: Path, out: Path) -> dict:
-    """Each object's mean training pose (chordal mean rotation, mean translation) for every frame."""
+def mean_poses(train: Path) -> dict:
+    """obj_id -> (R (3,3), t (3,) m): each object's mean pose over the training dataset
+    ``train`` (chordal mean rotation, mean translation)."""
     from kpgen.datasets.store.shards import Dataset
-    from kpgen.model.eval import bop_csv
-    from kpgen.model.eval.evaluate import evaluate_csv, frame_ids
 
     poses = {}
     data = Dataset(train)
     for i in range(len(data)):
-        sample = data[i]
+        sample = data.read(i, skip=("rgb", "depth", "depth_filled", "instance"))
         for obj, pose in zip(sample.obj_id, sample.pose):
             poses.setdefault(int(obj), []).append(pose.astype(np.float64))
-    mean = {o: (Rotation.from_matrix([p[:, :3] for p in ps]).mean().as_matrix(), np.mean([p[:, 3] for p in ps], 0))
+    return {o: (Rotation.from_matrix([p[:, :3] for p in ps]).mean().as_matrix(), np.mean([p[:, 3] for p in ps], 0))
             for o, ps in poses.items()}
+
+
+def constant_auc(train: Path, test: Path, out: Path) -> dict:
+    """Each object's mean training pose (`mean_poses`) for every frame."""
+    from kpgen.datasets.store.shards import Dataset
+    from kpgen.model.eval import bop_csv
+    from kpgen.model.eval.evaluate import evaluate_csv, frame_ids
+
+    mean = mean_poses(train)
     test_set = Dataset(test)
     rows = [{"scene_id": s, "im_id": i, "obj_id": o, "score": 1.0, "R": mean[o][0], "t": mean[o][1], "time": 0.0}
             for index, (s, i) in enumerate(frame_ids(test_set)) for o in set(test_set[index].obj_id.tolist())]
