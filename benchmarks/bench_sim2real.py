@@ -15,9 +15,10 @@ and settings:
    staged table scenes. Per setting and training seed s (1..``--seeds``): ``--scenes`` training
    scenes of dataset seed s and 16 held out (seed 1000 + s), which are also the trainer's
    validation frames (the last checkpoint is scored, so they select nothing).
-4. Budget (``--device``), the same for every setting: on a CPU the tiny network, 900 steps of
-   batch 8 at 160x120 (YCB-Video's Kinect scaled by 1/4), 240 scenes: about 13 min per setting
-   on 2 quiet cores, the scenes included; on ``cuda`` the full network (``ycb`` preset), 6000
+4. Budget (``--device``), the same for every setting: on a CPU the tiny network, 600 steps of
+   batch 8 at 160x120 (YCB-Video's Kinect scaled by 1/4), 240 scenes: about 14 min per setting
+   on 2 cores at the rates measured with 900 steps on 2026-12-22 (scenes 2 min, 0.92 s a step,
+   0.8 min to score each of 4 checkpoints; 20 min in all at 900 steps); on ``cuda`` the full network (``ycb`` preset), 6000
    steps at 320x240, 1000 scenes. The rest of `TrainConfig` at its defaults (augmentation on),
    one triangular learning-rate cycle over the budget. The run is trained in ``--curve-points``
    equal parts (resumed from ``last.pt``), and each part's checkpoint is scored on the real and
@@ -55,7 +56,7 @@ import bench_segmentation as segmentation  # noqa: E402  (the library, real fram
 
 HELD_OUT = 16
 KINECT = (1066.778, 1067.487, 312.9869, 241.3109)  # YCB-Video's colour camera at 640x480
-BUDGETS = {"cpu": {"preset": "tiny", "steps": 900, "scenes": 240, "scale": 0.25, "n_points": 2048},
+BUDGETS = {"cpu": {"preset": "tiny", "steps": 600, "scenes": 240, "scale": 0.25, "n_points": 2048},
            "cuda": {"preset": "ycb", "steps": 6000, "scenes": 1000, "scale": 0.5, "n_points": 0}}
 BATCH = 8
 # figure -> (what it is called, higher is better)
