@@ -66,7 +66,8 @@ class Checkout:
         self.config = folder / f"scenes_{self.commit}.toml"
         scenes = PLAIN_CONFIG if knows_plain and not photographic else CONFIG
         self.config.write_text("".join(f"{key} = {toml_value(value)}\n" for key, value in scenes.items()))
-        self.pictures = "plain" if knows_plain and not photographic else "photographic" if knows_plain else "before issue 21"
+        self.pictures = ("plain" if knows_plain and not photographic else "photographic" if knows_plain
+                         else "before issue 21")
         self.library = library
         self.keypoints = folder / f"first_{self.commit}" / "keypoints"
         self._run(self.keypoints.parent, 1, 1)  # selects the keypoints, untimed

@@ -308,7 +308,8 @@ def bootstrap_draws(counts: np.ndarray, strata: np.ndarray, seed: int = 0, resam
     """(resamples,) mIoU of resampled frames and seeds. counts (S,F,C,3) per training seed and
     frame (C classes; the objects row alone gives the objects IoU); frames are resampled with
     replacement within each stratum (``strata`` (F,) labels), seeds with replacement. The
-    draws depend only on the shapes, strata and ``seed``, so two settings' draws are paired. mIoU is over the classes labelled in all frames."""
+    draws depend only on the shapes, strata and ``seed``, so two settings' draws are paired.
+    mIoU is over the classes labelled in all frames."""
     rng = np.random.default_rng(seed)
     n_seeds, n_frames = counts.shape[:2]
     weights = np.zeros((resamples, n_frames))
@@ -416,6 +417,17 @@ FIGURES = {"miou": ("real_miou", "real_interval", "draws"),
            "objects_iou": ("real_objects_iou", "real_objects_interval", "objects_draws")}
 
 
+def verdict(base: list, other: list, higher: bool = True) -> str:
+    """The ablation's verdict on a feature from the 95 % intervals [low, high] of all_on
+    (``base``) and of the setting without it (``other``): "helps" or "hurts" only where they do
+    not overlap, else "not shown to help"; ``higher``: whether a larger figure is better."""
+    if base[0] > other[1]:
+        return "helps" if higher else "hurts"
+    if base[1] < other[0]:
+        return "hurts" if higher else "helps"
+    return "not shown to help"
+
+
 def ablation(rows: dict) -> dict:
     """{feature or "plain": {figure: delta, its paired interval, verdict}} against "all_on", for
     the real mIoU and the real objects IoU."""
@@ -425,10 +437,9 @@ def ablation(rows: dict) -> dict:
             continue
         out[name] = {}
         for figure, (value, bounds, draws) in FIGURES.items():
-            (lo, hi), (base_lo, base_hi) = row[bounds], base[bounds]
-            verdict = "helps" if base_lo > hi else "hurts" if base_hi < lo else "not shown to help"
             out[name][figure] = {"delta": round(base[value] - row[value], 4),
-                                 "delta_interval": interval(base[draws] - row[draws]), "verdict": verdict}
+                                 "delta_interval": interval(base[draws] - row[draws]),
+                                 "verdict": verdict(base[bounds], row[bounds])}
     return out
 
 

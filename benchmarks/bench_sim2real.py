@@ -18,11 +18,12 @@ and settings:
 4. Budget (``--device``), the same for every setting: on a CPU the tiny network, 600 steps of
    batch 8 at 160x120 (YCB-Video's Kinect scaled by 1/4), 240 scenes: about 14 min per setting
    on 2 cores at the rates measured with 900 steps on 2026-12-22 (scenes 2 min, 0.92 s a step,
-   0.8 min to score each of 4 checkpoints; 20 min in all at 900 steps); on ``cuda`` the full network (``ycb`` preset), 6000
-   steps at 320x240, 1000 scenes. The rest of `TrainConfig` at its defaults (augmentation on),
-   one triangular learning-rate cycle over the budget. The run is trained in ``--curve-points``
-   equal parts (resumed from ``last.pt``), and each part's checkpoint is scored on the real and
-   the held-out frames: the learning curve, whose last change shows whether the budget was enough.
+   0.8 min to score each of 4 checkpoints; 20 min in all at 900 steps); on ``cuda`` the full
+   network (``ycb`` preset), 6000 steps at 320x240, 1000 scenes. The rest of `TrainConfig` at
+   its defaults (augmentation on), one triangular learning-rate cycle over the budget. The run
+   is trained in ``--curve-points`` equal parts (resumed from ``last.pt``), and each part's
+   checkpoint is scored on the real and the held-out frames: the learning curve, whose last
+   change shows whether the budget was enough.
 5. Figures, on the real frames and the held-out synthetic ones: ADD-S AUC and ADD(S) AUC (VOCap,
    0 to 10 cm, as YCB-Video reports them); the segmentation of the network's point labels, per
    object IoU over the sampled points, their mean (mIoU) and the class-agnostic objects IoU;
@@ -274,15 +275,13 @@ def ablation(rows: dict) -> dict:
             continue
         out[name] = {}
         for figure, (_, higher) in ABLATED.items():
-            (lo, hi), (base_lo, base_hi) = row["real_intervals"][figure], base["real_intervals"][figure]
-            if None in (lo, base_lo):
+            bounds, base_bounds = row["real_intervals"][figure], base["real_intervals"][figure]
+            if None in (bounds[0], base_bounds[0]):
                 out[name][figure] = {"delta": None, "delta_interval": [None, None], "verdict": "not measured"}
                 continue
-            better, worse = (base_lo > hi, base_hi < lo) if higher else (base_hi < lo, base_lo > hi)
-            verdict = "helps" if better else "hurts" if worse else "not shown to help"
             out[name][figure] = {"delta": rounded(base["real"][figure] - row["real"][figure]),
                                  "delta_interval": interval(base["draws"][figure] - row["draws"][figure]),
-                                 "verdict": verdict}
+                                 "verdict": segmentation.verdict(base_bounds, bounds, higher)}
     return out
 
 

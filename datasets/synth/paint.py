@@ -79,6 +79,6 @@ def painted_albedo(rendered, K: np.ndarray, poses: list, paints: list) -> np.nda
             continue
         rows, cols = np.nonzero(rendered.instance == index)
         camera = backproject_pixels(rendered.depth, K, rows, cols)  # (N,3) m
-        rotation, translation = np.asarray(pose, dtype=np.float64)[:3, :3], np.asarray(pose, dtype=np.float64)[:3, 3]
-        albedo[rows, cols] = paint_colours(paint, (camera - translation) @ rotation)
+        pose = np.asarray(pose, dtype=np.float64)
+        albedo[rows, cols] = paint_colours(paint, (camera - pose[:3, 3]) @ pose[:3, :3])
     return albedo
